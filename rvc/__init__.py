@@ -1,0 +1,1 @@
+"""Autonomous retinal vein cannulation: perception, servoing, control and the simulated bench."""
