@@ -1,0 +1,193 @@
+"""Needle-tissue mechanics: contact, tip deflection, dimple, tenting, puncture.
+
+Quasi-static model stepped at the simulation rate (PHYSICS.md: wall, tenting,
+release jump are scenario parameters).  Inputs are the *kinematic* tip (where
+the undeflected tip would be, from the robot's true joints) and the tip axis.
+
+- Pressing onto tissue (the kinematic tip below the surface by ``press``)
+  is shared between the dimple of the tissue (``tissue_share``) and the
+  bending of the pliable glass tip about its elbow (the rest): the true tip
+  stays on the dented surface.  This deflection is what the NCC cue sees
+  (paper, contact detection).  Bending past ``max_deflection_um`` breaks the
+  tip: damage.
+- Cutting needs motion along the needle: the forward *horizontal* travel
+  since contact along the needle's heading (``cut``).  Pure lowering along Z
+  only presses (the paper's observation that lowering pushes the vein but
+  does not injure it).  On a vein the wall tents with ``cut``; the true tip
+  lags the kinematic one by up to ``release_jump`` (stored deflection); when
+  ``cut`` reaches the vein's tenting depth the wall gives, the lag relaxes
+  over ``release_s`` (a dramatic pop when short, a subtle slow puncture when
+  long) and the tip is in the lumen.
+- In the lumen the tip moves freely; reaching the lumen boundary and pushing
+  ``far_wall_tenting`` further punctures the far (or side) wall: a double
+  puncture.  Cutting into the retina or an artery past ``retina_puncture_um``
+  is damage.
+
+Coordinates: world metres; the eye may move (breathing), so the model works
+in eye coordinates (world minus the eye offset).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from rvc.config import EyeConfig, NeedleConfig
+from rvc.sim.eye import VEIN, Eye
+
+FREE, CONTACT, TENTING, LUMEN = "free", "contact", "tenting", "lumen"
+
+
+@dataclass
+class TissueState:
+    """Mechanical state plus the ground-truth events it has produced."""
+
+    phase: str = FREE
+    tip: np.ndarray = field(default_factory=lambda: np.zeros(3))  # true tip, world m
+    deflection: np.ndarray = field(default_factory=lambda: np.zeros(3))  # true - kinematic tip
+    press: float = 0.0  # kinematic tip below the unloaded surface, m
+    cut: float = 0.0  # forward travel along the needle heading since contact, m
+    contact_xy: np.ndarray | None = None  # eye frame
+    vessel: int = -1  # vessel under the contact, -1 for bare retina
+    dimple_depth: float = 0.0
+    dimple_radius: float = 0.0
+    lag: float = 0.0  # axial lag of the true tip (stored deflection), m
+    contact_time: float | None = None
+    puncture_time: float | None = None
+    puncture_tip: np.ndarray | None = None  # true tip at the moment the wall gave, world
+    double_puncture_time: float | None = None
+    damage: list[str] = field(default_factory=list)
+    pop_intensity: float = 0.0
+
+
+class NeedleTissue:
+    """Steps the contact mechanics of the needle tip against one :class:`Eye`."""
+
+    def __init__(self, eye: Eye, eye_cfg: EyeConfig, needle_cfg: NeedleConfig):
+        self.eye = eye
+        self.tissue_share = eye_cfg.tissue_share
+        self.retina_cut_m = eye_cfg.retina_puncture_um * 1e-6
+        self.max_deflection_m = needle_cfg.max_deflection_um * 1e-6
+        self.state = TissueState()
+        self._cut_origin: np.ndarray | None = None  # kinematic tip at first contact, eye frame
+
+    def step(self, kin_tip_w: np.ndarray, axis_w: np.ndarray, eye_offset: np.ndarray, t: float) -> TissueState:
+        """Advance to time ``t`` with the kinematic tip at ``kin_tip_w`` pointing along ``axis_w``."""
+        s = self.state
+        p = np.asarray(kin_tip_w, float) - eye_offset  # eye frame
+        n = np.asarray(axis_w, float) / np.linalg.norm(axis_w)
+        heading = n[:2] / max(np.linalg.norm(n[:2]), 1e-9)
+        if s.phase == LUMEN:
+            true_eye = self._in_lumen(p, n, t)
+        else:
+            true_eye = self._on_surface(p, n, heading, t)
+        s.tip = true_eye + eye_offset
+        s.deflection = true_eye - p
+        if s.puncture_time is not None:
+            v = self.eye.vessels[s.vessel]
+            tau = max(v.release_s, 0.05)
+            s.pop_intensity = min(1.0, 0.02 / max(v.release_s, 0.02)) * float(np.exp(-(t - s.puncture_time) / tau))
+        return s
+
+    # ------------------------------------------------------------------ phases
+    def _on_surface(self, p, n, heading, t):
+        s, eye = self.state, self.eye
+        surface = eye.surface_z(p[:2])
+        press = surface - p[2]
+        if press <= 0.0 and s.phase == FREE:
+            return p
+        if press <= 0.0 and s.cut <= 0.0:  # lifted off
+            self._release_contact()
+            return p
+        if s.phase == FREE:
+            s.phase, s.contact_xy = CONTACT, p[:2].copy()
+            s.contact_time = t if s.contact_time is None else s.contact_time
+            hit = eye.nearest_vessel(p[:2])
+            s.vessel = hit.index if hit is not None and hit.distance < hit.radius else -1
+            self._cut_origin = p.copy()
+        s.press = max(press, 0.0)
+        s.cut = max(float(np.dot(p[:2] - self._cut_origin[:2], heading)), 0.0)
+        vessel = eye.vessels[s.vessel] if s.vessel >= 0 else None
+        if s.cut > 0.0:
+            if vessel is not None and vessel.kind == VEIN:
+                s.phase = TENTING
+                s.lag = vessel.release_jump_m * min(s.cut / vessel.tenting_m, 1.0)
+                if s.cut >= vessel.tenting_m:
+                    return self._puncture(p, n, vessel, t)
+            elif s.cut > self.retina_cut_m:
+                self._damage("cut into " + ("an artery" if vessel is not None else "the retina"))
+        tissue = self.tissue_share * s.press
+        bend = s.press - tissue
+        if bend > self.max_deflection_m:
+            self._damage("needle tip broke against the tissue")
+        s.dimple_depth = tissue + (s.cut - s.lag if s.phase == TENTING else 0.0) * abs(n[2])
+        s.dimple_radius = max(2.5 * (vessel.radius.mean() if vessel is not None else 30e-6), 4 * s.dimple_depth)
+        # The true tip rests on the dented surface, pulled back by the stored lag.
+        tip = p + np.array([0.0, 0.0, bend]) - s.lag * n
+        return tip
+
+    def _puncture(self, p, n, vessel, t):
+        s = self.state
+        s.phase = LUMEN
+        s.puncture_time = t
+        s.puncture_tip = p - s.lag * n
+        self._release_lag = s.lag
+        return self._in_lumen(p, n, t)
+
+    def _in_lumen(self, p, n, t):
+        s, eye = self.state, self.eye
+        v = eye.vessels[s.vessel]
+        # the stored deflection springs forward over release_s, the dimple recovers
+        frac = 1.0 if v.release_s <= 0 else min((t - s.puncture_time) / v.release_s, 1.0)
+        s.lag = self._release_lag * (1.0 - frac)
+        s.dimple_depth *= 1.0 - frac
+        tip = p - s.lag * n
+        hit = eye.nearest_vessel(tip[:2])
+        r_out = hit.radius if hit is not None else 0.0
+        r_in = max(r_out - v.wall_m, 1e-6)
+        zc = eye.vessel_center_z(hit.point, r_out)
+        radial = float(np.hypot(hit.distance, tip[2] - zc))
+        if tip[2] > zc and radial > r_out:  # withdrawn back out through the entry hole
+            s.phase = FREE
+            s.lag = 0.0
+            s.vessel = -1
+            return tip
+        if radial >= r_in + v.far_wall_tenting_m and s.double_puncture_time is None:
+            s.double_puncture_time = t
+            self._damage("double puncture: needle through the far vessel wall")
+        if r_in < radial and s.double_puncture_time is None:
+            # the far wall tents: it holds the tip on the lumen boundary until it gives
+            offset = np.array([*(tip[:2] - hit.point), tip[2] - zc]) * (r_in / radial)
+            tip = np.array([*(hit.point + offset[:2]), zc + offset[2]])
+        return tip
+
+    # ----------------------------------------------------------------- helpers
+    def _release_contact(self):
+        s = self.state
+        s.phase, s.press, s.cut, s.lag = FREE, 0.0, 0.0, 0.0
+        s.dimple_depth = 0.0
+        s.contact_xy = None
+        self._cut_origin = None
+
+    def _damage(self, what: str):
+        if what not in self.state.damage:
+            self.state.damage.append(what)
+
+    def needle_inside(self, points_w: np.ndarray, eye_offset: np.ndarray) -> np.ndarray:
+        """Which needle centreline points are inside the punctured vessel (for the renderer)."""
+        s = self.state
+        inside = np.zeros(len(points_w), bool)
+        if s.puncture_time is None or s.vessel < 0:
+            return inside
+        for i, q in enumerate(np.asarray(points_w) - eye_offset):
+            hit = self.eye.nearest_vessel(q[:2])
+            if hit is None or hit.index != s.vessel or hit.distance > hit.radius:
+                if i > 0:
+                    break
+                continue
+            zc = self.eye.vessel_center_z(hit.point, hit.radius)
+            inside[i] = np.hypot(hit.distance, q[2] - zc) < hit.radius
+            if not inside[i] and i > 0:
+                break
+        return inside

@@ -1,0 +1,57 @@
+"""Eye geometry: seeded vessel network, surfaces, queries."""
+
+import numpy as np
+
+from rvc.config import EyeConfig
+from rvc.sim.eye import ARTERY, VEIN, Eye
+
+
+def test_network_is_seeded_and_in_range():
+    cfg = EyeConfig()
+    a, b, c = Eye(cfg, 5), Eye(cfg, 5), Eye(cfg, 6)
+    assert len(a.vessels) == len(b.vessels)
+    assert all(np.array_equal(u.xy, v.xy) for u, v in zip(a.vessels, b.vessels))
+    assert not np.allclose(a.vessels[0].xy[:10], c.vessels[0].xy[:10])
+    kinds = {v.kind for v in a.vessels}
+    assert kinds == {VEIN, ARTERY}
+    lo, hi = cfg.vein_diameter_um
+    mains = [v for v in a.vessels if v.kind == VEIN]
+    assert max(2 * v.radius.max() * 1e6 for v in mains) <= hi + 1e-6
+    assert all(2 * v.radius.min() * 1e6 >= 30 - 1e-6 for v in a.vessels)
+    for v in a.vessels:
+        w = v.wall_m * 1e6
+        assert cfg.wall_thickness_um[0] <= w <= cfg.wall_thickness_um[1]
+
+
+def test_veins_cross_the_field_of_view():
+    for seed in range(1, 9):
+        eye = Eye(EyeConfig(), seed)
+        near = [np.min(np.linalg.norm(v.xy - eye.center_xy, axis=1)) for v in eye.vessels if v.kind == VEIN]
+        assert min(near) < 1.0e-3, seed
+
+
+def test_surface_is_a_cup_with_vessels_on_top():
+    eye = Eye(EyeConfig(), 3, center_xy=(0.0, 0.0), apex_z=-1e-3)
+    assert abs(eye.retina_z(0.0, 0.0) + 1e-3) < 1e-12
+    assert eye.retina_z(2e-3, 0.0) > eye.retina_z(1e-3, 0.0) > -1e-3  # rises toward the rim
+    v = next(v for v in eye.vessels if v.kind == VEIN)
+    p = v.xy[len(v.xy) // 2]
+    hit = eye.nearest_vessel(p)
+    assert hit.index == eye.vessels.index(v) and hit.distance < 1e-9
+    top = eye.surface_z(p) - eye.retina_z(*p)
+    assert 1.0 * hit.radius < top < 2.0 * hit.radius  # a round vessel half-embedded
+
+
+def test_raster_height_matches_surface():
+    eye = Eye(EyeConfig(), 2, center_xy=(0.0, 0.0))
+    texel = 8e-6
+    origin, height, vid, rel = eye.rasterize(texel)
+    assert height.shape == vid.shape == rel.shape
+    rng = np.random.default_rng(0)
+    v = eye.vessels[0]
+    for p in v.xy[rng.integers(0, len(v.xy), 20)]:
+        i, j = np.round((p - origin) / texel - 0.5).astype(int)
+        if 0 <= i < height.shape[1] and 0 <= j < height.shape[0]:
+            expect = eye.surface_z(p) - eye.retina_z(*p)
+            assert abs(height[j, i] - expect) < 0.25 * v.radius.max()
+            assert vid[j, i] >= 0

@@ -1,0 +1,144 @@
+"""Needle-tissue mechanics (issue: contact at the surface, puncture only after
+tenting, the release jump, double puncture reachable, damage recorded)."""
+
+import numpy as np
+import pytest
+
+from rvc.config import EyeConfig, NeedleConfig
+from rvc.sim.eye import VEIN, Eye
+from rvc.sim.tissue import CONTACT, FREE, LUMEN, TENTING, NeedleTissue
+
+PITCH = np.deg2rad(25.0)
+STEP = 0.5e-6
+ZERO = np.zeros(3)
+
+
+def _setup(seed=4):
+    eye = Eye(EyeConfig(), seed, center_xy=(0.0, 0.0), apex_z=-1e-3)
+    vessel = max((v for v in eye.vessels if v.kind == VEIN), key=lambda v: len(v.xy))
+    i = len(vessel.xy) // 2
+    p = vessel.xy[i]
+    tang = vessel.xy[i + 1] - vessel.xy[i - 1]
+    tang /= np.linalg.norm(tang)
+    axis = np.array([np.cos(PITCH) * tang[0], np.cos(PITCH) * tang[1], -np.sin(PITCH)])
+    return eye, vessel, p, axis
+
+
+def _lower_to_contact(mech, eye, p, axis, t=0.0):
+    z = eye.surface_z(p) + 100e-6
+    while mech.state.phase == FREE:
+        z -= STEP
+        t += 1e-3
+        mech.step(np.array([p[0], p[1], z]), axis, ZERO, t)
+    return z, t
+
+
+def test_contact_happens_at_the_surface():
+    eye, vessel, p, axis = _setup()
+    mech = NeedleTissue(eye, EyeConfig(), NeedleConfig())
+    z, _ = _lower_to_contact(mech, eye, p, axis)
+    assert abs(z - eye.surface_z(p)) <= STEP
+    assert mech.state.phase == CONTACT and mech.state.contact_time is not None
+    assert mech.state.vessel == eye.vessels.index(vessel)
+
+
+def test_pressing_deflects_the_tip_and_dimples_but_never_punctures():
+    eye, vessel, p, axis = _setup()
+    cfg = EyeConfig()
+    mech = NeedleTissue(eye, cfg, NeedleConfig())
+    z, t = _lower_to_contact(mech, eye, p, axis)
+    surface = eye.surface_z(p)
+    for _ in range(200):  # 100 um of pure lowering past contact
+        z -= STEP
+        t += 1e-3
+        st = mech.step(np.array([p[0], p[1], z]), axis, ZERO, t)
+    press = surface - z
+    assert st.phase == CONTACT and st.puncture_time is None
+    assert st.dimple_depth == pytest.approx(cfg.tissue_share * press, rel=1e-6)
+    assert st.deflection[2] == pytest.approx((1 - cfg.tissue_share) * press, rel=1e-6)  # the tip bends up
+    assert st.tip[2] == pytest.approx(surface - st.dimple_depth, abs=1e-9)  # it rests on the dent
+    assert not st.damage
+
+
+def test_puncture_only_after_tenting_then_release_jump():
+    eye, vessel, p, axis = _setup()
+    mech = NeedleTissue(eye, EyeConfig(), NeedleConfig())
+    z, t = _lower_to_contact(mech, eye, p, axis)
+    k = np.array([p[0], p[1], z - 20e-6])
+    mech.step(k, axis, ZERO, t)
+    travelled = 0.0
+    while mech.state.puncture_time is None:
+        before_phase, lag = mech.state.phase, mech.state.lag
+        k = k + STEP * axis
+        travelled += STEP
+        t += 1e-3
+        mech.step(k, axis, ZERO, t)
+    # the wall tented first and gave when the forward travel reached its tenting depth
+    assert before_phase == TENTING and lag > 0.9 * vessel.release_jump_m
+    assert abs(travelled * np.cos(PITCH) - vessel.tenting_m) <= STEP
+    assert mech.state.phase == LUMEN
+    tip_at_puncture = mech.state.tip.copy()
+    # hold the kinematic tip still: the stored deflection releases, the tip springs forward
+    mech.step(k, axis, ZERO, t + vessel.release_s + 1e-3)
+    jump = np.dot(mech.state.tip - tip_at_puncture, axis)
+    assert jump == pytest.approx(vessel.release_jump_m, abs=1e-6)
+    assert mech.state.pop_intensity > 0
+
+
+def test_double_puncture_is_reachable_and_recorded():
+    eye, vessel, p, axis = _setup()
+    mech = NeedleTissue(eye, EyeConfig(), NeedleConfig())
+    z, t = _lower_to_contact(mech, eye, p, axis)
+    k = np.array([p[0], p[1], z - 10e-6])
+    for _ in range(4000):
+        k = k + STEP * axis
+        t += 1e-3
+        mech.step(k, axis, ZERO, t)
+        if mech.state.double_puncture_time is not None:
+            break
+    st = mech.state
+    assert st.puncture_time is not None and st.double_puncture_time > st.puncture_time
+    assert any("double puncture" in d for d in st.damage)
+    # the far wall was met below the lumen's entry point
+    assert st.tip[2] < st.puncture_tip[2]
+
+
+def test_cutting_into_bare_retina_is_damage():
+    eye, vessel, p, axis = _setup()
+    # find bare retina: a point at least 300 um from every vessel
+    rng = np.random.default_rng(1)
+    while True:
+        q = rng.uniform(-2e-3, 2e-3, 2)
+        hit = eye.nearest_vessel(q)
+        if hit is None or hit.distance > 300e-6:
+            break
+    mech = NeedleTissue(eye, EyeConfig(), NeedleConfig())
+    z, t = _lower_to_contact(mech, eye, q, axis)
+    assert mech.state.vessel == -1
+    k = np.array([q[0], q[1], z])
+    for _ in range(200):
+        k = k + STEP * axis
+        t += 1e-3
+        mech.step(k, axis, ZERO, t)
+    assert mech.state.puncture_time is None
+    assert any("retina" in d for d in mech.state.damage)
+
+
+def test_pressing_too_hard_breaks_the_tip():
+    eye, vessel, p, axis = _setup()
+    needle = NeedleConfig(max_deflection_um=40.0)
+    mech = NeedleTissue(eye, EyeConfig(), needle)
+    z, t = _lower_to_contact(mech, eye, p, axis)
+    mech.step(np.array([p[0], p[1], z - 80e-6]), axis, ZERO, t + 0.1)
+    assert any("broke" in d for d in mech.state.damage)
+
+
+def test_lifting_off_releases_contact_and_breathing_moves_the_tissue():
+    eye, vessel, p, axis = _setup()
+    mech = NeedleTissue(eye, EyeConfig(), NeedleConfig())
+    z, t = _lower_to_contact(mech, eye, p, axis)
+    mech.step(np.array([p[0], p[1], z + 50e-6]), axis, ZERO, t + 0.01)
+    assert mech.state.phase == FREE and mech.state.dimple_depth == 0.0
+    # the eye rising 60 um under a still needle brings the tissue into contact
+    mech.step(np.array([p[0], p[1], z + 50e-6]), axis, np.array([0, 0, 60e-6]), t + 0.02)
+    assert mech.state.phase == CONTACT
