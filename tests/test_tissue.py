@@ -142,3 +142,31 @@ def test_lifting_off_releases_contact_and_breathing_moves_the_tissue():
     # the eye rising 60 um under a still needle brings the tissue into contact
     mech.step(np.array([p[0], p[1], z + 50e-6]), axis, np.array([0, 0, 60e-6]), t + 0.02)
     assert mech.state.phase == CONTACT
+
+
+def test_far_wall_holds_a_vertical_push_and_gives_to_forward_travel():
+    eye, vessel, p, axis = _setup()
+    mech = NeedleTissue(eye, EyeConfig(), NeedleConfig())
+    z, t = _lower_to_contact(mech, eye, p, axis)
+    k = np.array([p[0], p[1], z])
+    while mech.state.puncture_time is None:
+        k = k + STEP * axis
+        t += 1e-3
+        mech.step(k, axis, ZERO, t)
+    t += 1.0  # let the release finish
+    for _ in range(300):  # 150 um straight down: the far wall is pressed, not cut
+        k = k - np.array([0, 0, STEP])
+        t += 1e-3
+        st = mech.step(k, axis, ZERO, t)
+    assert st.phase == LUMEN and st.double_puncture_time is None
+    hit = eye.nearest_vessel(st.tip[:2])
+    r = np.hypot(hit.distance, st.tip[2] - eye.vessel_center_z(hit.point, hit.radius))
+    assert r <= hit.radius - vessel.wall_m + 1e-9  # held on the inner wall
+    travel = 0.0
+    while mech.state.double_puncture_time is None and travel < 200e-6:
+        k = k + STEP * axis
+        travel += STEP
+        t += 1e-3
+        mech.step(k, axis, ZERO, t)
+    assert mech.state.double_puncture_time is not None
+    assert travel * np.cos(PITCH) == pytest.approx(vessel.far_wall_tenting_m, abs=2 * STEP)

@@ -18,9 +18,9 @@ the undeflected tip would be, from the robot's true joints) and the tip axis.
   ``cut`` reaches the vein's tenting depth the wall gives, the lag relaxes
   over ``release_s`` (a dramatic pop when short, a subtle slow puncture when
   long) and the tip is in the lumen.
-- In the lumen the tip moves freely; reaching the lumen boundary and pushing
-  ``far_wall_tenting`` further punctures the far (or side) wall: a double
-  puncture.  Cutting into the retina or an artery past ``retina_puncture_um``
+- In the lumen the tip moves freely; the inner wall holds it (the needle
+  bends), and forward travel of ``far_wall_tenting`` against it punctures the
+  far (or side) wall: a double puncture.  Cutting into the retina or an artery past ``retina_puncture_um``
   is damage.
 
 Coordinates: world metres; the eye may move (breathing), so the model works
@@ -71,6 +71,8 @@ class NeedleTissue:
         self.max_deflection_m = needle_cfg.max_deflection_um * 1e-6
         self.state = TissueState()
         self._cut_origin: np.ndarray | None = None  # kinematic tip at first contact, eye frame
+        self._far_origin: np.ndarray | None = None  # kinematic tip when the tip met the inner wall
+        self._release_lag = self._release_dimple = 0.0
 
     def step(self, kin_tip_w: np.ndarray, axis_w: np.ndarray, eye_offset: np.ndarray, t: float) -> TissueState:
         """Advance to time ``t`` with the kinematic tip at ``kin_tip_w`` pointing along ``axis_w``."""
@@ -132,35 +134,42 @@ class NeedleTissue:
         s.phase = LUMEN
         s.puncture_time = t
         s.puncture_tip = p - s.lag * n
-        self._release_lag = s.lag
+        self._release_lag, self._release_dimple = s.lag, s.dimple_depth
+        self._far_origin = None
         return self._in_lumen(p, n, t)
 
     def _in_lumen(self, p, n, t):
         s, eye = self.state, self.eye
         v = eye.vessels[s.vessel]
-        # the stored deflection springs forward over release_s, the dimple recovers
+        # the stored deflection springs forward over release_s, the top wall recovers
         frac = 1.0 if v.release_s <= 0 else min((t - s.puncture_time) / v.release_s, 1.0)
         s.lag = self._release_lag * (1.0 - frac)
-        s.dimple_depth *= 1.0 - frac
+        s.dimple_depth = self._release_dimple * (1.0 - frac)
         tip = p - s.lag * n
+        if s.double_puncture_time is not None:
+            return tip  # through the far wall: nothing holds the tip any more
         hit = eye.nearest_vessel(tip[:2])
-        r_out = hit.radius if hit is not None else 0.0
-        r_in = max(r_out - v.wall_m, 1e-6)
-        zc = eye.vessel_center_z(hit.point, r_out)
-        radial = float(np.hypot(hit.distance, tip[2] - zc))
-        if tip[2] > zc and radial > r_out:  # withdrawn back out through the entry hole
-            s.phase = FREE
-            s.lag = 0.0
-            s.vessel = -1
+        zc = eye.vessel_center_z(hit.point, hit.radius)
+        offset = np.array([*(tip[:2] - hit.point), tip[2] - zc])
+        radial = float(np.linalg.norm(offset))
+        r_in = max(hit.radius - v.wall_m, 1e-6)
+        if offset[2] > 0 and radial > hit.radius:  # withdrawn back out through the entry hole
+            s.phase, s.lag, s.vessel, s.dimple_depth = FREE, 0.0, -1, 0.0
             return tip
-        if radial >= r_in + v.far_wall_tenting_m and s.double_puncture_time is None:
+        if radial <= r_in:
+            self._far_origin = None
+            return tip
+        # On the inner wall: the wall holds the tip (the needle bends) and is cut
+        # only by forward travel along the needle, like the near wall.
+        if self._far_origin is None:
+            self._far_origin = p.copy()
+        heading = n[:2] / max(np.linalg.norm(n[:2]), 1e-9)
+        if float(np.dot(p[:2] - self._far_origin[:2], heading)) >= v.far_wall_tenting_m:
             s.double_puncture_time = t
             self._damage("double puncture: needle through the far vessel wall")
-        if r_in < radial and s.double_puncture_time is None:
-            # the far wall tents: it holds the tip on the lumen boundary until it gives
-            offset = np.array([*(tip[:2] - hit.point), tip[2] - zc]) * (r_in / radial)
-            tip = np.array([*(hit.point + offset[:2]), zc + offset[2]])
-        return tip
+            return tip
+        held = offset * (r_in / radial)
+        return np.array([*(hit.point + held[:2]), zc + held[2]])
 
     # ----------------------------------------------------------------- helpers
     def _release_contact(self):
