@@ -73,7 +73,7 @@ class MicroscopeConfig:
     rotation_deg: float = _f(0.0, -180.0, 180.0, "image axes vs robot XY, unknown to the controller")
     fps: float = _f(30.0, 5.0, 120.0, "frame rate")
     latency_ms: float = _f(25.0, 0.0, 200.0, "exposure-to-delivery latency")
-    blur_um_per_px: float = _f(70.0, 10.0, 1000.0, "height off the focus plane per px of blur sigma")
+    blur_um_per_px: float = _f(220.0, 10.0, 1000.0, "height off the focus plane per px of blur sigma")
     focus_offset_um: float = _f(0.0, -500.0, 500.0, "focus plane height above the retina at the centre")
     noise_sigma: float = _f(2.5, 0.0, 20.0, "sensor noise, grey levels")
     jpeg_quality: int = _f(85, 20, 100, "compression quality (100 = lossless-looking)")

@@ -1,0 +1,86 @@
+"""The ``rvc`` command line (DESIGN.md, contracts)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rvc.config import ScenarioError, load_scenario
+
+
+def _render(args) -> int:
+    from rvc.sim.scripted import render_sequence
+    from rvc.sim.world import SimWorld
+
+    scenario = load_scenario(args.scenario)
+    world = SimWorld(scenario)
+    t0 = time.perf_counter()
+    rows = render_sequence(world, args.frames, Path(args.out))
+    wall = time.perf_counter() - t0
+    events = {
+        "contact_frame": next((r["frame"] for r in rows if r["contact"]), None),
+        "puncture_frame": next((r["frame"] for r in rows if r["punctured"]), None),
+        "double_puncture_frame": next((r["frame"] for r in rows if r["double_punctured"]), None),
+    }
+    print(f"rendered {len(rows)} frames to {args.out} in {wall:.1f} s "
+          f"({rows[-1]['t'] / wall:.1f}x real time); " + ", ".join(f"{k}={v}" for k, v in events.items()))
+    return 0
+
+
+def _bench(args) -> int:
+    from rvc.sim.world import SimWorld
+
+    scenario = load_scenario(args.scenario)
+    world = SimWorld(scenario)
+    times = []
+    for _ in range(args.frames):
+        scene = world.render_scene(world.clock.now())
+        t0 = time.perf_counter()
+        world.renderer.render(scene, world.camera_state)
+        times.append((time.perf_counter() - t0) * 1e3)
+        world.robot.command_velocity(np.array([0, 0, -0.3e-3, 0, 0]))
+        world.step(world.frame_period)
+    render = {"median_ms": float(np.median(times)), "p95_ms": float(np.percentile(times, 95)), "frames": len(times)}
+    result = {"render": render}
+    print(f"render: median {render['median_ms']:.2f} ms, p95 {render['p95_ms']:.2f} ms per 640x480 frame "
+          f"({render['median_ms'] / 10.0:.2f} x the 10 ms target, {render['median_ms'] / 33.3:.2f} x the 33 ms frame)")
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(result, indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="rvc", description="Autonomous retinal vein cannulation (simulated SHER bench)")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("render", help="render microscope frames of a scripted needle path")
+    r.add_argument("--scenario", default=None, help="scenario TOML (default: the shipped default)")
+    r.add_argument("--frames", type=int, default=300)
+    r.add_argument("--out", required=True, help="output folder for frame_NNNN.png and truth.jsonl")
+    r.set_defaults(func=_render)
+
+    b = sub.add_parser("bench", help="time the hot paths")
+    b.add_argument("--scenario", default=None)
+    b.add_argument("--frames", type=int, default=200)
+    b.add_argument("--out", default=None, help="write the figures as JSON here")
+    b.set_defaults(func=_bench)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ScenarioError, ValueError, RuntimeError) as e:
+        print(f"rvc {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
