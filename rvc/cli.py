@@ -55,6 +55,42 @@ def _bench(args) -> int:
     return 0
 
 
+def _progress(label: str):
+    def show(i: int, n: int):
+        if i == n or i % max(n // 20, 1) == 0:
+            print(f"{label}: {i}/{n}", flush=True)
+    return show
+
+
+def _tip_set(folder: Path, split: str, n: int) -> Path:
+    """The rendered tip set at ``folder``, rendered first if it is not there."""
+    from rvc.sim.datasets import HELDOUT_SEEDS, TRAIN_SEEDS, write_tip_set
+
+    if (folder / "labels.jsonl").is_file() and len((folder / "labels.jsonl").read_text().splitlines()) >= n:
+        return folder
+    seeds = TRAIN_SEEDS if split == "train" else HELDOUT_SEEDS
+    return write_tip_set(load_scenario(), folder, n, seeds, progress=_progress(f"render {split} tips"))
+
+
+def _dataset(args) -> int:
+    _tip_set(Path(args.out), args.split, args.n)
+    print(f"tip set ({args.split}, {args.n} images) in {args.out}")
+    return 0
+
+
+def _train(args) -> int:
+    import torch
+
+    from rvc.perception.tip_train import train_tip
+
+    torch.set_num_threads(args.threads)
+    data = Path(args.data)
+    train_dir = _tip_set(data / "train", "train", args.n)
+    facts = train_tip(train_dir, Path(args.out), steps=args.steps, seed=args.seed)
+    print(json.dumps(facts))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rvc", description="Autonomous retinal vein cannulation (simulated SHER bench)")
     sub = p.add_subparsers(dest="command", required=True)
@@ -64,6 +100,23 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--frames", type=int, default=300)
     r.add_argument("--out", required=True, help="output folder for frame_NNNN.png and truth.jsonl")
     r.set_defaults(func=_render)
+
+    d = sub.add_parser("dataset", help="render a labelled tip image set from the simulator")
+    d.add_argument("kind", choices=["tip"])
+    d.add_argument("--split", choices=["train", "heldout"], default="train", help="seed range: never shared")
+    d.add_argument("--n", type=int, default=1500)
+    d.add_argument("--out", required=True)
+    d.set_defaults(func=_dataset)
+
+    t = sub.add_parser("train", help="train a perception network on simulator data (long: run in the background)")
+    t.add_argument("kind", choices=["tip"])
+    t.add_argument("--data", default="data/tip", help="dataset folder (rendered there first if missing)")
+    t.add_argument("--n", type=int, default=1500, help="training images")
+    t.add_argument("--steps", type=int, default=1500)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--threads", type=int, default=2)
+    t.add_argument("--out", default="models/tip_net.pt")
+    t.set_defaults(func=_train)
 
     b = sub.add_parser("bench", help="time the hot paths")
     b.add_argument("--scenario", default=None)

@@ -1,0 +1,97 @@
+"""Training of the needle-tip network on a rendered tip set (paper: needle tip detection).
+
+Reads a folder written by :func:`rvc.sim.datasets.write_tip_set` (PNG images
+and ``labels.jsonl``); it never touches the simulator.  Augmentations are the
+paper's: random crop-and-resize near the tip (the out-of-focus look and scale
+changes), random rotations, pixel dropout and hue jitter.  Training runs on
+crops around the tip (the network is fully convolutional; it tracks on crops
+at run time).  Reproducible: a fixed seed drives every random choice.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from rvc.perception.tip_net import TipNet, decode, tip_loss
+from rvc.perception.weights import save_weights
+
+CROP = 192
+
+
+def load_tip_set(folder: Path) -> tuple[list[np.ndarray], np.ndarray]:
+    """Images (RGB uint8) and their (u, v) labels."""
+    rows = [json.loads(x) for x in (Path(folder) / "labels.jsonl").read_text().splitlines()]
+    if not rows:
+        raise ValueError(f"{folder}: empty tip set")
+    images = [cv2.cvtColor(cv2.imread(str(Path(folder) / r["file"])), cv2.COLOR_BGR2RGB) for r in rows]
+    return images, np.array([[r["u"], r["v"]] for r in rows], np.float32)
+
+
+def augment(image: np.ndarray, uv: np.ndarray, rng: np.random.Generator, crop: int = CROP):
+    """One augmented crop and its label: rotation and scale about the tip, a random
+    placement of the tip in the crop, hue jitter and pixel dropout."""
+    angle = rng.uniform(-180, 180)
+    scale = float(np.exp(rng.uniform(np.log(0.55), np.log(1.5))))
+    target = rng.uniform(12, crop - 12, 2)
+    m = cv2.getRotationMatrix2D((float(uv[0]), float(uv[1])), angle, scale)
+    m[:, 2] += target - uv
+    out = cv2.warpAffine(image, m, (crop, crop), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    hsv = cv2.cvtColor(out, cv2.COLOR_RGB2HSV)
+    hsv[..., 0] = ((hsv[..., 0].astype(np.int16) + int(rng.integers(-8, 9))) % 180).astype(np.uint8)
+    out = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+    out = cv2.convertScaleAbs(out, alpha=rng.uniform(0.8, 1.2), beta=rng.uniform(-15, 15))
+    drop = rng.uniform(size=out.shape[:2]) < rng.uniform(0, 0.02)
+    out[drop] = 0
+    return out, target.astype(np.float32)
+
+
+def to_tensor(images: list[np.ndarray]) -> torch.Tensor:
+    return torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float() / 255.0
+
+
+def train_tip(train_dir: Path, out: Path, steps: int, batch: int = 12, lr: float = 2e-3, seed: int = 0,
+              log=print, heldout_dir: Path | None = None) -> dict:
+    """Train from scratch; save the weights to ``out``; return training facts."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    images, labels = load_tip_set(train_dir)
+    net = TipNet()
+    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.1)
+    t0 = time.time()
+    net.train()
+    for step in range(1, steps + 1):
+        idx = rng.integers(0, len(images), batch)
+        pairs = [augment(images[i], labels[i], rng) for i in idx]
+        x = to_tensor([p[0] for p in pairs])
+        uv = torch.from_numpy(np.stack([p[1] for p in pairs]))
+        loss = tip_loss(net(x), uv[:, 0], uv[:, 1])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step % 25 == 0 or step == steps:
+            log(f"tip step {step}/{steps} loss {loss.item():.3f} ({time.time() - t0:.0f} s)")
+    save_weights(net, out)
+    return {"steps": steps, "batch": batch, "lr": lr, "seed": seed, "train_images": len(images),
+            "train_seconds": round(time.time() - t0, 1)}
+
+
+@torch.no_grad()
+def crop_errors(net: TipNet, images, labels, rng: np.random.Generator, crop: int = CROP) -> np.ndarray:
+    """Pixel errors of the network on crops around (but not centred on) each labelled tip."""
+    net.eval()
+    errs = []
+    for img, uv in zip(images, labels):
+        off = rng.uniform(-crop / 3, crop / 3, 2)
+        x0 = int(np.clip(round(uv[0] - crop / 2 + off[0]), 0, img.shape[1] - crop))
+        y0 = int(np.clip(round(uv[1] - crop / 2 + off[1]), 0, img.shape[0] - crop))
+        d = decode(net(to_tensor([img[y0:y0 + crop, x0:x0 + crop]])))[0]
+        errs.append(np.hypot(d.u + x0 - uv[0], d.v + y0 - uv[1]))
+    return np.array(errs)

@@ -1,0 +1,47 @@
+"""Saving and safely loading network weights (``torch.load(weights_only=True)``:
+no pickled code runs).  A missing or corrupt file is a :class:`WeightsError`
+that names the file and what is wrong with it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import nn
+
+
+class WeightsError(RuntimeError):
+    pass
+
+
+def save_weights(net: nn.Module, path: Path) -> None:
+    """State dict in half precision (the card records the format)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: (v.half() if v.is_floating_point() else v) for k, v in net.state_dict().items()}
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(state, tmp)
+    tmp.replace(path)
+
+
+def load_weights(net: nn.Module, path: Path) -> nn.Module:
+    """Load ``path`` into ``net`` (same architecture) and put it in eval mode."""
+    path = Path(path)
+    if not path.is_file():
+        raise WeightsError(f"weights file not found: {path} (train it with `rvc train`)")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - torch raises many kinds for a damaged file
+        raise WeightsError(f"weights file {path} is corrupt or not a weights file: {e}") from None
+    if not isinstance(state, dict):
+        raise WeightsError(f"weights file {path} does not hold a state dict")
+    ref = net.state_dict()
+    missing, unexpected = sorted(set(ref) - set(state)), sorted(set(state) - set(ref))
+    if missing or unexpected:
+        raise WeightsError(f"weights file {path} does not fit {type(net).__name__}: "
+                           f"missing {missing[:3]}, unexpected {unexpected[:3]}")
+    for k, v in state.items():
+        if not isinstance(v, torch.Tensor) or v.shape != ref[k].shape:
+            raise WeightsError(f"weights file {path}: tensor {k} has the wrong shape")
+    net.load_state_dict({k: v.to(ref[k].dtype) for k, v in state.items()})
+    return net.eval()
