@@ -91,6 +91,28 @@ def _train(args) -> int:
     return 0
 
 
+def _eval(args) -> int:
+    import torch
+
+    from rvc.perception.tip_detector import TipDetector
+    from rvc.perception.tip_eval import evaluate_tip
+    from rvc.sim.datasets import HELDOUT_SEEDS, tip_samples
+
+    torch.set_num_threads(args.threads)
+    scenario = load_scenario(args.scenario)
+    detector = TipDetector(Path(args.weights) if args.weights else None)
+    samples = tip_samples(scenario, args.n, HELDOUT_SEEDS, start=args.start)
+    result = {"kind": "tip", "scenario": args.scenario or "default", "heldout_seeds": f"{HELDOUT_SEEDS.start}+{args.start}",
+              **evaluate_tip(detector, samples, np.random.default_rng(args.start))}
+    for mode in ("track", "acquire"):
+        m = result[mode]
+        print(f"tip {mode}: median {m['median_px']:.2f} px, p95 {m['p95_px']:.2f} px, "
+              f"low-confidence {100 * m['low_confidence_rate']:.1f}% ({m['median_ms']:.0f} ms/frame)")
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(result, indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rvc", description="Autonomous retinal vein cannulation (simulated SHER bench)")
     sub = p.add_subparsers(dest="command", required=True)
@@ -117,6 +139,16 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--threads", type=int, default=2)
     t.add_argument("--out", default="models/tip_net.pt")
     t.set_defaults(func=_train)
+
+    e = sub.add_parser("eval", help="evaluate a shipped model on freshly rendered held-out data")
+    e.add_argument("kind", choices=["tip"])
+    e.add_argument("--scenario", default=None)
+    e.add_argument("--n", type=int, default=300)
+    e.add_argument("--start", type=int, default=1000, help="offset into the held-out seed range")
+    e.add_argument("--weights", default=None)
+    e.add_argument("--threads", type=int, default=2)
+    e.add_argument("--out", required=True, help="metrics JSON")
+    e.set_defaults(func=_eval)
 
     b = sub.add_parser("bench", help="time the hot paths")
     b.add_argument("--scenario", default=None)

@@ -26,3 +26,13 @@ class JointState:
 
     q: np.ndarray
     t: float
+
+
+@dataclass(frozen=True)
+class TipEstimate:
+    """Detected needle tip in image pixels with a confidence in [0, 1] the controller gates on."""
+
+    u: float
+    v: float
+    confidence: float
+    t: float

@@ -41,7 +41,7 @@ def augment(image: np.ndarray, uv: np.ndarray, rng: np.random.Generator, crop: i
     target = rng.uniform(12, crop - 12, 2)
     m = cv2.getRotationMatrix2D((float(uv[0]), float(uv[1])), angle, scale)
     m[:, 2] += target - uv
-    out = cv2.warpAffine(image, m, (crop, crop), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    out = cv2.warpAffine(image, m, (crop, crop), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)  # no mirrored ghost tips
     hsv = cv2.cvtColor(out, cv2.COLOR_RGB2HSV)
     hsv[..., 0] = ((hsv[..., 0].astype(np.int16) + int(rng.integers(-8, 9))) % 180).astype(np.uint8)
     out = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)

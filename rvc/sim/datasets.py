@@ -54,7 +54,7 @@ def random_needle_joints(world: SimWorld, rng: np.random.Generator) -> np.ndarra
     return q
 
 
-def tip_samples(base: Scenario, n: int, seeds: range, start: int = 0, per_world: int = 12):
+def tip_samples(base: Scenario, n: int, seeds: range, start: int = 0, per_world: int = 30):
     """Yield ``n`` (image RGB uint8, tip (u, v), meta) samples; worlds from ``seeds[start:]``."""
     made, k = 0, start
     while made < n:

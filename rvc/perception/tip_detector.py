@@ -1,0 +1,64 @@
+"""Run-time needle-tip detection at camera rate (paper: needle tip detection).
+
+The tip network is fully convolutional: it tracks the tip on a small crop
+around the last estimate, and re-acquires it on the whole frame when the
+confidence falls below ``reacquire_below`` (or there is no estimate yet).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from rvc.perception.tip_net import TipNet, decode
+from rvc.perception.weights import load_weights
+from rvc.types import Frame, TipEstimate
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parents[2] / "models" / "tip_net.pt"
+
+
+class TipDetector:
+    def __init__(self, weights: Path | None = None, roi_px: int = 160, reacquire_below: float = 0.25):
+        if roi_px % 32:
+            raise ValueError(f"roi_px must be a multiple of 32, got {roi_px}")
+        self.net = load_weights(TipNet(), weights or DEFAULT_WEIGHTS)
+        self.roi_px = roi_px
+        self.reacquire_below = reacquire_below
+        self.last: TipEstimate | None = None
+
+    def reset(self) -> None:
+        self.last = None
+
+    @torch.no_grad()
+    def _run(self, image: np.ndarray, x0: int, y0: int) -> tuple[float, float, float]:
+        x = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float() / 255.0
+        d = decode(self.net(x))[0]
+        return d.u + x0, d.v + y0, d.confidence
+
+    def acquire(self, frame: Frame) -> TipEstimate:
+        """Search the whole frame."""
+        u, v, c = self._run(frame.image, 0, 0)
+        self.last = TipEstimate(u, v, c, frame.t)
+        return self.last
+
+    def track(self, frame: Frame, around: tuple[float, float]) -> TipEstimate:
+        """Search a crop centred on ``around``."""
+        h, w = frame.image.shape[:2]
+        r = self.roi_px
+        x0 = int(np.clip(round(around[0] - r / 2), 0, w - r))
+        y0 = int(np.clip(round(around[1] - r / 2), 0, h - r))
+        u, v, c = self._run(frame.image[y0:y0 + r, x0:x0 + r], x0, y0)
+        self.last = TipEstimate(u, v, c, frame.t)
+        return self.last
+
+    def detect(self, frame: Frame) -> TipEstimate:
+        """Track near the last confident tip; re-acquire on the whole frame otherwise."""
+        if frame.image.shape != (480, 640, 3) or frame.image.dtype != np.uint8:
+            raise ValueError(f"expected a 480x640x3 uint8 frame, got {frame.image.shape} {frame.image.dtype}")
+        if self.last is not None and self.last.confidence >= self.reacquire_below:
+            est = self.track(frame, (self.last.u, self.last.v))
+            if est.confidence >= self.reacquire_below:
+                return est
+        return self.acquire(frame)
