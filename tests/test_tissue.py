@@ -57,6 +57,11 @@ def test_pressing_deflects_the_tip_and_dimples_but_never_punctures():
     assert st.dimple_depth == pytest.approx(cfg.tissue_share * press, rel=1e-6)
     assert st.deflection[2] == pytest.approx((1 - cfg.tissue_share) * press, rel=1e-6)  # the tip bends up
     assert st.tip[2] == pytest.approx(surface - st.dimple_depth, abs=1e-9)  # it rests on the dent
+    # the tip segment flattened about its elbow: the tip slid forward along the heading
+    heading = axis[:2] / np.linalg.norm(axis[:2])
+    slide = float(np.dot(st.deflection[:2], heading))
+    assert slide == pytest.approx(st.deflection[2] * np.tan(PITCH), rel=0.1)
+    assert np.linalg.norm(st.tip - (np.array([p[0], p[1], z]) - 4e-3 * axis)) == pytest.approx(4e-3, rel=1e-9)
     assert not st.damage
 
 

@@ -7,7 +7,9 @@ the undeflected tip would be, from the robot's true joints) and the tip axis.
 - Pressing onto tissue (the kinematic tip below the surface by ``press``)
   is shared between the dimple of the tissue (``tissue_share``) and the
   bending of the pliable glass tip about its elbow (the rest): the true tip
-  stays on the dented surface.  This deflection is what the NCC cue sees
+  stays on the dented surface, and as the tip segment flattens about the
+  elbow the tip slides forward along the needle's heading (and downhill
+  sideways on the flank of a vessel).  This deflection is what the NCC cue sees
   (paper, contact detection).  Bending past ``max_deflection_um`` breaks the
   tip: damage.
 - Cutting needs motion along the needle: the forward *horizontal* travel
@@ -34,6 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from rvc.config import EyeConfig, NeedleConfig
+from rvc.robot.kinematics import SherKinematics
 from rvc.sim.eye import VEIN, Eye
 
 FREE, CONTACT, TENTING, LUMEN = "free", "contact", "tenting", "lumen"
@@ -64,8 +67,10 @@ class TissueState:
 class NeedleTissue:
     """Steps the contact mechanics of the needle tip against one :class:`Eye`."""
 
-    def __init__(self, eye: Eye, eye_cfg: EyeConfig, needle_cfg: NeedleConfig):
+    def __init__(self, eye: Eye, eye_cfg: EyeConfig, needle_cfg: NeedleConfig,
+                 tip_segment_m: float = SherKinematics.TIP_SEGMENT_M):
         self.eye = eye
+        self.tip_segment_m = tip_segment_m
         self.tissue_share = eye_cfg.tissue_share
         self.retina_cut_m = eye_cfg.retina_puncture_um * 1e-6
         self.max_deflection_m = needle_cfg.max_deflection_um * 1e-6
@@ -125,9 +130,18 @@ class NeedleTissue:
             self._damage("needle tip broke against the tissue")
         s.dimple_depth = tissue + (s.cut - s.lag if s.phase == TENTING else 0.0) * abs(n[2])
         s.dimple_radius = max(2.5 * (vessel.radius.mean() if vessel is not None else 30e-6), 4 * s.dimple_depth)
-        # The true tip rests on the dented surface, pulled back by the stored lag.
-        tip = p + np.array([0.0, 0.0, bend]) - s.lag * n
-        return tip
+        # The tip segment pivots about the elbow until the tip rests on the dented
+        # surface: it flattens and the tip slides forward (the visible deflection),
+        # then the stored lag pulls it back along the needle.
+        elbow = p - self.tip_segment_m * n
+        rest_z = surface - tissue
+        reach = np.sqrt(max(self.tip_segment_m**2 - (elbow[2] - rest_z) ** 2, 0.0))
+        tip_xy = elbow[:2] + reach * heading
+        # On a sloping surface (the flank of a vessel) the pressed tip also slips downhill sideways.
+        side = np.array([-heading[1], heading[0]])
+        slope = (eye.surface_z(p[:2] + 3e-6 * side) - eye.surface_z(p[:2] - 3e-6 * side)) / 6e-6
+        tip_xy = tip_xy - np.clip(slope, -1.0, 1.0) * bend * side
+        return np.array([*tip_xy, rest_z]) - s.lag * n
 
     def _puncture(self, p, n, vessel, t):
         s = self.state

@@ -25,6 +25,7 @@ from rvc.sim.tissue import LUMEN, NeedleTissue
 from rvc.types import Frame
 
 START_HEIGHT_M = 1.2e-3  # tip above the retina at q = 0
+BEND_M = 0.6e-3  # length of the pliable distal tip that takes the deflection
 TISSUE_HZ = 600.0  # mechanics update rate: puncture timing resolution ~ 1.7 ms
 # Arc lengths (m) from the tip at which the tip segment is sampled: dense near the tip.
 TIP_SAMPLES_M = np.array([0, 8, 16, 28, 44, 64, 90, 125, 170, 230, 310, 420, 560, 750, 1000, 1350, 1800, 2400, 3100, 4000]) * 1e-6
@@ -185,9 +186,9 @@ class SimWorld:
         pose = self._tip_pose
         z = pose.rotation[:, 2]
         tip_seg = pose.translation[None, :] - TIP_SAMPLES_M[:, None] * z[None, :]
-        # Cantilever shape from the elbow: the tip's deflection fades towards the elbow.
-        x = 1.0 - TIP_SAMPLES_M / TIP_SAMPLES_M[-1]
-        shape = (3 * x**2 - x**3) / 2
+        # The glass is thinnest at the tip (bending stiffness ~ diameter^4), so the
+        # deflection bends the distal BEND_M of the needle and fades behind it.
+        shape = np.clip(1.0 - TIP_SAMPLES_M / BEND_M, 0.0, 1.0) ** 2
         tip_seg = tip_seg + shape[:, None] * self.tissue.state.deflection[None, :]
         shaft, s_shaft = self.kin.needle_centerline(self.robot.q_true)
         beyond = s_shaft > TIP_SAMPLES_M[-1] + 1e-9
