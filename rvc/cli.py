@@ -91,7 +91,67 @@ def _train(args) -> int:
     return 0
 
 
+CONTACT_CARD = Path("models/contact_ncc.json")
+
+
+def _contact_sequences(scenario, n: int, seeds: range, start: int):
+    from rvc.sim.sequences import contact_sequence
+
+    show = _progress("render contact sequences")
+    out, k = [], start
+    while len(out) < n:
+        try:
+            out.append(contact_sequence(scenario, seeds[k]))
+        except RuntimeError as e:  # an eye with no vein near the view is no example
+            print(f"skipped: {e}")
+        k += 1
+        show(len(out), n)
+    return out
+
+
+def _tune(args) -> int:
+    from rvc.perception.contact_tune import drop_curve, score, tune_gamma
+    from rvc.sim.datasets import TRAIN_SEEDS
+
+    seqs = _contact_sequences(load_scenario(args.scenario), args.examples, TRAIN_SEEDS, 5000)
+    curves = [drop_curve(s, args.template_px, args.roi_px) for s in seqs]
+    gamma = tune_gamma(curves, seqs)
+    expected = score(curves, seqs, gamma)
+    card = {"detector": "NCC (TM_CCOEFF_NORMED) contact detector", "gamma": gamma, "template_px": args.template_px,
+            "roi_px": args.roi_px, "examples": args.examples, "example_seeds": f"{TRAIN_SEEDS.start + 5000}..",
+            "rule": "smallest gamma no example reaches before its true contact, plus 0.01",
+            "expected": expected, "command": f"rvc tune contact --examples {args.examples}"}
+    CONTACT_CARD.parent.mkdir(exist_ok=True)
+    CONTACT_CARD.write_text(json.dumps(card, indent=2))
+    o = expected["overshoot_um"] or {"mean": float("nan"), "max": float("nan")}
+    print(f"gamma = {gamma:.3f} from {args.examples} examples; expected overshoot mean {o['mean']:.0f} um, "
+          f"max {o['max']:.0f} um; written to {CONTACT_CARD}")
+    return 0
+
+
+def _eval_contact(args) -> dict:
+    from rvc.perception.contact_tune import drop_curve, score
+    from rvc.sim.datasets import HELDOUT_SEEDS
+
+    if not CONTACT_CARD.is_file():
+        raise RuntimeError(f"{CONTACT_CARD} not found: run `rvc tune contact` first")
+    card = json.loads(CONTACT_CARD.read_text())
+    seqs = _contact_sequences(load_scenario(args.scenario), args.n, HELDOUT_SEEDS, args.start)
+    curves = [drop_curve(s, card["template_px"], card["roi_px"]) for s in seqs]
+    result = {"kind": "contact", "roi_centre": "true tip pixel (the tip detector is scored by rvc eval tip)",
+              **score(curves, seqs, card["gamma"])}
+    o = result["overshoot_um"] or {"mean": float("nan"), "max": float("nan")}
+    print(f"contact: {result['detected']}/{result['n']} detected, {result['early']} early, {result['missed']} missed; "
+          f"overshoot mean {o['mean']:.0f} um, max {o['max']:.0f} um (paper: 39 / 82)")
+    return result
+
+
 def _eval(args) -> int:
+    if args.kind == "contact":
+        result = _eval_contact(args)
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(result, indent=2))
+        return 0
     import torch
 
     from rvc.perception.tip_detector import TipDetector
@@ -141,14 +201,22 @@ def build_parser() -> argparse.ArgumentParser:
     t.set_defaults(func=_train)
 
     e = sub.add_parser("eval", help="evaluate a shipped model on freshly rendered held-out data")
-    e.add_argument("kind", choices=["tip"])
+    e.add_argument("kind", choices=["tip", "contact"])
     e.add_argument("--scenario", default=None)
-    e.add_argument("--n", type=int, default=300)
+    e.add_argument("--n", type=int, default=300, help="images (tip) or sequences (contact)")
     e.add_argument("--start", type=int, default=1000, help="offset into the held-out seed range")
     e.add_argument("--weights", default=None)
     e.add_argument("--threads", type=int, default=2)
     e.add_argument("--out", required=True, help="metrics JSON")
     e.set_defaults(func=_eval)
+
+    u = sub.add_parser("tune", help="choose the NCC contact threshold gamma from example contacts")
+    u.add_argument("kind", choices=["contact"])
+    u.add_argument("--scenario", default=None)
+    u.add_argument("--examples", type=int, default=14, help="example contacts (the paper used 14)")
+    u.add_argument("--template-px", type=int, default=48)
+    u.add_argument("--roi-px", type=int, default=128)
+    u.set_defaults(func=_tune)
 
     b = sub.add_parser("bench", help="time the hot paths")
     b.add_argument("--scenario", default=None)

@@ -45,7 +45,7 @@ def pick_target(world: SimWorld, rng: np.random.Generator, max_dist_m: float = 1
             if v.kind == VEIN:
                 best.extend(v.xy[np.linalg.norm(v.xy - view, axis=1) < max_dist_m])
     if not best:
-        raise RuntimeError("no vein within reach of the view centre in this eye")
+        raise RuntimeError(f"world seed {world.scenario.seed}: no vein within reach of the view centre")
     return np.asarray(best[int(rng.integers(len(best)))])
 
 
