@@ -1,0 +1,1 @@
+"""The viser surgical console (issue: the console). Not built yet: `rvc render` stands in."""
