@@ -86,7 +86,8 @@ def _train(args) -> int:
     torch.set_num_threads(args.threads)
     data = Path(args.data)
     train_dir = _tip_set(data / "train", "train", args.n)
-    facts = train_tip(train_dir, Path(args.out), steps=args.steps, seed=args.seed)
+    facts = train_tip(train_dir, Path(args.out), steps=args.steps, seed=args.seed, lr=args.lr,
+                      init=Path(args.init) if args.init else None)
     print(json.dumps(facts))
     return 0
 
@@ -197,6 +198,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--steps", type=int, default=1500)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=2)
+    t.add_argument("--lr", type=float, default=2e-3, help="peak learning rate of the one-cycle schedule")
+    t.add_argument("--init", default=None, help="continue from these weights instead of from scratch")
     t.add_argument("--out", default="models/tip_net.pt")
     t.set_defaults(func=_train)
 

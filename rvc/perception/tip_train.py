@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from rvc.perception.tip_net import TipNet, decode, tip_loss
-from rvc.perception.weights import save_weights
+from rvc.perception.weights import load_weights, save_weights
 
 CROP = 192
 
@@ -56,12 +56,12 @@ def to_tensor(images: list[np.ndarray]) -> torch.Tensor:
 
 
 def train_tip(train_dir: Path, out: Path, steps: int, batch: int = 12, lr: float = 2e-3, seed: int = 0,
-              log=print, heldout_dir: Path | None = None) -> dict:
-    """Train from scratch; save the weights to ``out``; return training facts."""
+              log=print, init: Path | None = None) -> dict:
+    """Train from scratch (or continue from the weights ``init``); save to ``out``; return training facts."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     images, labels = load_tip_set(train_dir)
-    net = TipNet()
+    net = TipNet() if init is None else load_weights(TipNet(), init)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.1)
     t0 = time.time()
@@ -79,7 +79,8 @@ def train_tip(train_dir: Path, out: Path, steps: int, batch: int = 12, lr: float
         if step % 25 == 0 or step == steps:
             log(f"tip step {step}/{steps} loss {loss.item():.3f} ({time.time() - t0:.0f} s)")
     save_weights(net, out)
-    return {"steps": steps, "batch": batch, "lr": lr, "seed": seed, "train_images": len(images),
+    return {"steps": steps, "batch": batch, "lr": lr, "seed": seed, "init": None if init is None else str(init),
+            "train_images": len(images),
             "train_seconds": round(time.time() - t0, 1)}
 
 
