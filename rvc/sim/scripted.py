@@ -29,7 +29,7 @@ STANDARD_FRAMES = 300  # the script's length at its natural speed
 
 def pick_target(world: SimWorld, rng: np.random.Generator, max_dist_m: float = 1.2e-3) -> np.ndarray:
     """A vein centreline point near the view centre, aligned with the needle heading."""
-    heading = world._tip_pose.rotation[:2, 2]
+    heading = world.tip_pose.rotation[:2, 2]
     heading = heading / np.linalg.norm(heading)
     view = world.camera_state.center_w[:2]
     best = []
@@ -62,8 +62,8 @@ class ScriptedPath:
 
     def command(self) -> np.ndarray:
         w, k = self.world, self.speedup
-        tip = w._tip_pose.translation
-        axis = w._tip_pose.rotation[:, 2]
+        tip = w.tip_pose.translation
+        axis = w.tip_pose.rotation[:, 2]
         truth = w.tissue.state
         v = np.zeros(3)
         if self.phase == "approach":

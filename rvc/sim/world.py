@@ -145,7 +145,7 @@ class SimWorld:
 
     def _update_tissue(self):
         pose = self.kin.tip_pose(self.robot.q_true)
-        self._tip_pose = pose
+        self.tip_pose = pose  # truth: the undeflected tip frame from the true joints
         self.tissue.step(pose.translation, pose.rotation[:, 2], self.eye_offset(), self.clock.now())
 
     # ---------------------------------------------------------------- camera
@@ -183,7 +183,7 @@ class SimWorld:
 
     def needle_centerline(self) -> tuple[np.ndarray, np.ndarray]:
         """True needle centreline (tip first, deflection applied) and outer diameters."""
-        pose = self._tip_pose
+        pose = self.tip_pose
         z = pose.rotation[:, 2]
         tip_seg = pose.translation[None, :] - TIP_SAMPLES_M[:, None] * z[None, :]
         # The glass is thinnest at the tip (bending stiffness ~ diameter^4), so the
@@ -223,7 +223,7 @@ class SimWorld:
         return GroundTruth(
             t=self.clock.now(),
             tip_m=st.tip.copy(),
-            kinematic_tip_m=self._tip_pose.translation.copy(),
+            kinematic_tip_m=self.tip_pose.translation.copy(),
             tip_px=project(self.camera_state, st.tip[None, :])[0],
             phase=st.phase,
             contact=st.phase != "free",
@@ -248,7 +248,7 @@ class SimWorld:
 
     def rcm_error_m(self, rcm_w: np.ndarray) -> float:
         """Distance of the RCM point from the true tool axis (paper eq. sclera constraint)."""
-        pose = self._tip_pose
+        pose = self.tip_pose
         r = pose.rotation[:, 2]
         d = np.asarray(rcm_w, float) - pose.translation
         return float(np.linalg.norm(d - r * np.dot(r, d)))
