@@ -38,7 +38,6 @@ Everything is deterministic in (eye, seed, scene, camera).
 
 from __future__ import annotations
 
-import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -933,29 +932,3 @@ def synthetic_needle(tip, heading_deg: float = 0.0, tip_len_m: float = 4e-3, sha
     pts = np.vstack([tip + s1[:, None] * d1, tip + tip_len_m * d1 + s2[:, None] * d2])
     return pts, tip_diameter_m + taper * np.concatenate([s1, tip_len_m + s2])
 
-
-def benchmark_render(n: int = 100) -> dict:
-    """Median and p95 render time (ms) of a needle descending over the default scene."""
-    from rvc.config import EyeConfig
-
-    cfg = MicroscopeConfig()
-    eye = Eye(EyeConfig(), 1, center_xy=(0.0, 0.0), apex_z=-1.5e-3)
-    renderer = MicroscopeRenderer(cfg, eye, seed=1)
-    z0 = float(eye.retina_z(0.0, 0.0))
-    cam = CameraState.from_config(cfg, (0.0, 0.0, z0))
-    times = []
-    for i in range(n + 3):
-        tip = np.array([0.2e-3 * np.sin(i / 15), 0.1e-3, z0 + 0.8e-3 * (1 - i / (n + 3))])
-        pts, diam = synthetic_needle(tip)
-        scene = RenderScene(t=i / cfg.fps, needle_points=pts, needle_diameter=diam)
-        t0 = time.perf_counter()
-        renderer.render(scene, cam)
-        if i >= 3:  # the first frames build the per-camera caches
-            times.append((time.perf_counter() - t0) * 1e3)
-    out = {"n": n, "median_ms": float(np.median(times)), "p95_ms": float(np.percentile(times, 95))}
-    print(f"render: median {out['median_ms']:.2f} ms, p95 {out['p95_ms']:.2f} ms over {n} frames")
-    return out
-
-
-if __name__ == "__main__":
-    benchmark_render()

@@ -242,13 +242,3 @@ class SimWorld:
             if abs(g.t - t) < 1e-9:
                 return g
         raise KeyError(f"no frame was captured at t={t}")
-
-    def in_lumen(self) -> bool:
-        return self.tissue.state.phase == LUMEN and self.tissue.state.double_puncture_time is None
-
-    def rcm_error_m(self, rcm_w: np.ndarray) -> float:
-        """Distance of the RCM point from the true tool axis (paper eq. sclera constraint)."""
-        pose = self.tip_pose
-        r = pose.rotation[:, 2]
-        d = np.asarray(rcm_w, float) - pose.translation
-        return float(np.linalg.norm(d - r * np.dot(r, d)))
