@@ -1,1 +1,1 @@
-"""The viser surgical console (issue: the console). Not built yet: `rvc render` stands in."""
+"""The viser surgical console: `rvc console` (server.py: panels, scene, feed; controller.py: the loop thread)."""

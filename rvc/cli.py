@@ -37,22 +37,79 @@ def _bench(args) -> int:
 
     scenario = load_scenario(args.scenario)
     world = SimWorld(scenario)
-    times = []
-    for _ in range(args.frames):
+    times, frames, stride = [], [], max(1, args.frames // 60)  # about 60 frames kept for the perception timing
+    for k in range(args.frames):
         scene = world.render_scene(world.clock.now())
         t0 = time.perf_counter()
-        world.renderer.render(scene, world.camera_state)
+        image = world.renderer.render(scene, world.camera_state)
         times.append((time.perf_counter() - t0) * 1e3)
+        if k % stride == 0:
+            frames.append((image, world.truth().tip_px))
         world.robot.command_velocity(np.array([0, 0, -0.3e-3, 0, 0]))
         world.step(world.frame_period)
     render = {"median_ms": float(np.median(times)), "p95_ms": float(np.percentile(times, 95)), "frames": len(times)}
     result = {"render": render}
     print(f"render: median {render['median_ms']:.2f} ms, p95 {render['p95_ms']:.2f} ms per 640x480 frame "
           f"({render['median_ms'] / 10.0:.2f} x the 10 ms target, {render['median_ms'] / 33.3:.2f} x the 33 ms frame)")
+    result["perception"] = _bench_perception(frames, args.threads)
+    from rvc.control.bench import bench_optimizer
+
+    opt = result["optimizer"] = bench_optimizer()
+    ours, croc = opt["ours"], opt["crocoddyl"]
+    croc_text = (f"crocoddyl FDDP {croc['cold_ms']:.1f} ms ({opt['ratio_crocoddyl_over_ours_cold']:.2f} x our cold)"
+                 if isinstance(croc, dict) else f"crocoddyl {croc}")
+    print(f"optimizer: cold {ours['cold_ms']:.1f} ms, warm {ours['warm_ms']:.1f} ms, MPC re-plan "
+          f"{ours['mpc_replan_ms']:.1f} ms ({ours['mpc_replan_ms'] / opt['frame_ms']:.2f} of the 33 ms frame); {croc_text}")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(result, indent=2))
     return 0
+
+
+def _bench_perception(frames, threads: int) -> dict:
+    """Perception per 30 Hz frame on rendered frames of a lowering needle (issue 3, part 6): tip
+    tracking, the NCC contact update, and the puncture network's step at its 7 Hz share of the frames."""
+    import torch
+
+    from rvc.perception.contact import NccContactDetector
+    from rvc.perception.puncture_detector import DEFAULT_WEIGHTS as PUNCTURE_WEIGHTS
+    from rvc.perception.puncture_net import NETWORK_HZ, SOURCE_HZ, PunctureNet, crop_around
+    from rvc.perception.tip_detector import TipDetector
+    from rvc.perception.tip_net import image_tensor
+    from rvc.perception.weights import load_weights
+    from rvc.types import Frame
+
+    torch.set_num_threads(threads)
+    tip = TipDetector()
+    card = json.loads(CONTACT_CARD.read_text()) if CONTACT_CARD.is_file() else {}
+    ncc = NccContactDetector(card.get("gamma", 0.18), card.get("template_px", 48), card.get("roi_px", 128))
+    shipped = PUNCTURE_WEIGHTS.is_file()
+    puncture = (load_weights(PunctureNet(), PUNCTURE_WEIGHTS) if shipped else PunctureNet().eval()).for_inference()
+    ms = {"tip": [], "ncc": [], "puncture": []}
+    around, hidden = frames[0][1], None
+    ncc.start(frames[0][0], around)
+    for k, (image, _) in enumerate(frames):
+        t0 = time.perf_counter()
+        est = tip.track(Frame(image=image, t=k / SOURCE_HZ), around)
+        t1 = time.perf_counter()
+        ncc.update(image, (est.u, est.v))
+        t2 = time.perf_counter()
+        _, hidden = puncture.step(image_tensor(crop_around(image, (est.u, est.v))), hidden)
+        t3 = time.perf_counter()
+        for name, dt in (("tip", t1 - t0), ("ncc", t2 - t1), ("puncture", t3 - t2)):
+            ms[name].append(dt * 1e3)
+        around = (est.u, est.v)
+    med = {f"{k}_ms": float(np.median(v)) for k, v in ms.items()}
+    share = NETWORK_HZ / SOURCE_HZ
+    frame_ms = med["tip_ms"] + med["ncc_ms"] + share * med["puncture_ms"]
+    out = {**med, "puncture_share": share, "frame_ms": frame_ms, "budget_ms": 1e3 / SOURCE_HZ,
+           "ratio_to_budget": frame_ms / (1e3 / SOURCE_HZ), "frames": len(frames), "torch_threads": torch.get_num_threads(),
+           "puncture_weights": str(PUNCTURE_WEIGHTS) if shipped else "random init (no shipped weights: timing only)"}
+    print(f"perception: tip {med['tip_ms']:.1f} ms + NCC {med['ncc_ms']:.2f} ms + puncture {med['puncture_ms']:.1f} ms "
+          f"x 7/30 = {frame_ms:.1f} ms per frame ({out['ratio_to_budget']:.2f} of the 33 ms budget; "
+          f"{len(frames)} frames, {out['torch_threads']} torch threads"
+          f"{'' if shipped else ', puncture net random init: no ' + str(PUNCTURE_WEIGHTS.name) + ' yet'})")
+    return out
 
 
 def _progress(label: str):
@@ -73,8 +130,44 @@ def _tip_set(folder: Path, split: str, n: int) -> Path:
 
 
 def _dataset(args) -> int:
-    _tip_set(Path(args.out), args.split, args.n)
-    print(f"tip set ({args.split}, {args.n} images) in {args.out}")
+    if args.kind == "puncture":
+        return _puncture_dataset(args)
+    n = args.n or 1500
+    _tip_set(Path(args.out), args.split, n)
+    print(f"tip set ({args.split}, {n} images) in {args.out}")
+    return 0
+
+
+PUNCTURE_SEED_OFFSET = 2000  # puncture events start here in TRAIN_SEEDS / HELDOUT_SEEDS (dataset split)
+
+
+def _puncture_dataset(args) -> int:
+    from rvc.sim.datasets import HELDOUT_SEEDS, TRAIN_SEEDS
+    from rvc.sim.sequences import write_puncture_set
+
+    n = args.n or (220 if args.split == "train" else 50)
+    seeds = TRAIN_SEEDS if args.split == "train" else HELDOUT_SEEDS
+    start = PUNCTURE_SEED_OFFSET if args.start is None else args.start
+    write_puncture_set(load_scenario(), Path(args.out), n, seeds, start,
+                       progress=_progress(f"render {args.split} puncture events"))
+    print(f"puncture set ({args.split}, {n} events, seeds {seeds.start + start}..) in {args.out}")
+    return 0
+
+
+TRAIN_DEFAULTS = {
+    "tip": {"data": "data/tip", "n": 1500, "steps": 1500, "lr": 2e-3, "out": "models/tip_net.pt"},
+    "puncture": {"data": "data/puncture", "steps": 700, "lr": 1e-3, "out": "models/puncture_net.pt"},
+}
+
+
+def _train_puncture(args) -> int:
+    from rvc.perception.puncture_train import train_puncture
+
+    facts = train_puncture(Path(args.data) / "train", Path(args.out), steps=args.steps, n=args.n, batch=args.batch,
+                           lr=args.lr, seed=args.seed, init=Path(args.init) if args.init else None,
+                           encoder_init=Path(args.encoder_init) if args.encoder_init else None,
+                           save_every=args.save_every, log=lambda m: print(m, flush=True))
+    print(json.dumps(facts), flush=True)
     return 0
 
 
@@ -83,7 +176,12 @@ def _train(args) -> int:
 
     from rvc.perception.tip_train import train_tip
 
+    for k, v in TRAIN_DEFAULTS[args.kind].items():
+        if getattr(args, k) is None:
+            setattr(args, k, v)
     torch.set_num_threads(args.threads)
+    if args.kind == "puncture":
+        return _train_puncture(args)
     data = Path(args.data)
     train_dir = _tip_set(data / "train", "train", args.n)
     facts = train_tip(train_dir, Path(args.out), steps=args.steps, seed=args.seed, lr=args.lr,
@@ -147,7 +245,55 @@ def _eval_contact(args) -> dict:
     return result
 
 
+def _puncture_sequences(scenario, n: int, seeds: range, start: int, speed: float):
+    """Yield ``n`` fresh puncture sequences (one at a time: each holds its full frames)."""
+    from rvc.sim.sequences import puncture_sequence
+
+    show, made, k = _progress("render and score puncture sequences"), 0, start
+    while made < n:
+        try:
+            seq = puncture_sequence(scenario, seeds[k], speed=speed)
+        except RuntimeError as e:  # no vein near the view, or the tip met no vein wall
+            print(f"skipped: {e}")
+        else:
+            yield seq
+            made += 1
+            show(made, n)
+        k += 1
+
+
+def _eval_puncture(args) -> dict:
+    import torch
+
+    from rvc.perception.puncture_detector import PunctureDetector
+    from rvc.perception.puncture_eval import evaluate_puncture
+    from rvc.sim.datasets import HELDOUT_SEEDS
+    from rvc.sim.sequences import INSERT_SPEED
+
+    torch.set_num_threads(args.threads)
+    detector = PunctureDetector(Path(args.weights) if args.weights else None)
+    seqs = _puncture_sequences(load_scenario(args.scenario), args.n, HELDOUT_SEEDS, args.start, INSERT_SPEED)
+    result = {"kind": "puncture", "scenario": args.scenario or "default",
+              "heldout_seeds": f"{HELDOUT_SEEDS.start}+{args.start}", "insertion_speed_mm_s": INSERT_SPEED * 1e3,
+              "crop_centre": "true tip pixel (the tip detector is scored by rvc eval tip)",
+              "delay": "exposure time of the frame the detector fired on minus the true puncture time",
+              "dz": "implied = delay x speed x |dir_z|; robot = kinematic tip descent since the puncture; "
+                    "tip = true tip descent since the wall gave (includes the pop)",
+              **evaluate_puncture(detector, seqs)}
+    d, z = result["delay_s"] or {"median": float("nan"), "max": float("nan")}, result["dz_implied_um"]
+    z = z or {"mean": float("nan"), "max": float("nan")}
+    print(f"puncture: {result['detected']}/{result['n']} detected, {result['early']} early (false detection before "
+          f"the true puncture), {result['missed']} missed; delay median {d['median']:.3f} s, max {d['max']:.3f} s; "
+          f"Dz implied mean {z['mean']:.1f} um, max {z['max']:.1f} um at {INSERT_SPEED * 1e3:.1f} mm/s (paper: 11 / 26)")
+    return result
+
+
 def _eval(args) -> int:
+    if args.kind == "puncture":
+        result = _eval_puncture(args)
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(result, indent=2))
+        return 0
     if args.kind == "contact":
         result = _eval_contact(args)
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
@@ -174,6 +320,38 @@ def _eval(args) -> int:
     return 0
 
 
+def _trials(args) -> int:
+    from rvc.trials.campaign import run_campaign
+
+    if args.eyes < 1 or args.per_eye < 1 or args.jobs < 1:
+        raise ValueError("--eyes, --per-eye and --jobs must be at least 1")
+    if args.mode != "autonomous":
+        raise ValueError(f"--mode {args.mode}: the operator models are not built yet (only autonomous)")
+    mpc = "none" if args.no_mpc else "all" if args.mpc else "paper"
+    s = run_campaign(load_scenario(args.scenario), args.eyes, args.per_eye, mpc, args.jobs, Path(args.out))
+    fmt = lambda d: "-" if d is None else f"mean {d['mean']:.1f}, max {d['max']:.1f}"  # noqa: E731
+    print(f"{s['n_success']}/{s['n_trials']} success, {s['double_punctures']} double punctures, {s['aborted']} aborted; "
+          f"xy error um {fmt(s['xy_error_um'])} (paper 9 / 16); RCM error um {fmt(s['rcm_error_um'])} (paper max 22); "
+          f"duration MPC s {fmt(s['duration_mpc_s'])} (paper mean 35); contact overshoot um "
+          f"{fmt(s['contact_overshoot_um'])} (paper 39 / 82); puncture Dz um {fmt(s['puncture_overshoot_dz_um'])} "
+          f"(paper 11 / 26); {s['realtime_factor']:.2f}x real time; written to {args.out}")
+    return 0
+
+
+def _console(args) -> int:
+    from app.server import serve
+
+    console = serve(load_scenario(args.scenario), args.host, args.port, args.allow_remote, args.passcode)
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        print("stopping the console: the robot stops", flush=True)
+    finally:
+        console.close()
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rvc", description="Autonomous retinal vein cannulation (simulated SHER bench)")
     sub = p.add_subparsers(dest="command", required=True)
@@ -185,28 +363,34 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=_render)
 
     d = sub.add_parser("dataset", help="render a labelled tip image set from the simulator")
-    d.add_argument("kind", choices=["tip"])
+    d.add_argument("kind", choices=["tip", "puncture"])
     d.add_argument("--split", choices=["train", "heldout"], default="train", help="seed range: never shared")
-    d.add_argument("--n", type=int, default=1500)
+    d.add_argument("--n", type=int, default=None, help="images (tip: 1500) or events (puncture: 220 train, 50 heldout)")
+    d.add_argument("--start", type=int, default=None, help="puncture: offset into the split's seed range "
+                   f"(default {PUNCTURE_SEED_OFFSET}; writers on disjoint offsets can share --out)")
     d.add_argument("--out", required=True)
     d.set_defaults(func=_dataset)
 
     t = sub.add_parser("train", help="train a perception network on simulator data (long: run in the background)")
-    t.add_argument("kind", choices=["tip"])
-    t.add_argument("--data", default="data/tip", help="dataset folder (rendered there first if missing)")
-    t.add_argument("--n", type=int, default=1500, help="training images")
-    t.add_argument("--steps", type=int, default=1500)
+    t.add_argument("kind", choices=["tip", "puncture"])
+    t.add_argument("--data", default=None, help="dataset folder, with train/ in it (tip: data/tip, rendered there "
+                                                 "first if missing; puncture: data/puncture, from `rvc dataset puncture`)")
+    t.add_argument("--n", type=int, default=None, help="training images (tip: 1500) or events (puncture: all)")
+    t.add_argument("--steps", type=int, default=None, help="tip: 1500, puncture: 700")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=2)
-    t.add_argument("--lr", type=float, default=2e-3, help="peak learning rate of the one-cycle schedule")
+    t.add_argument("--lr", type=float, default=None, help="peak learning rate of the one-cycle schedule (tip: 2e-3, puncture: 1e-3)")
     t.add_argument("--init", default=None, help="continue from these weights instead of from scratch")
-    t.add_argument("--out", default="models/tip_net.pt")
+    t.add_argument("--encoder-init", default=None, help="puncture: start the encoder from these tip-network weights")
+    t.add_argument("--batch", type=int, default=2, help="puncture: clips per step")
+    t.add_argument("--save-every", type=int, default=50, help="puncture: checkpoint to --out every this many steps")
+    t.add_argument("--out", default=None, help="tip: models/tip_net.pt, puncture: models/puncture_net.pt")
     t.set_defaults(func=_train)
 
     e = sub.add_parser("eval", help="evaluate a shipped model on freshly rendered held-out data")
-    e.add_argument("kind", choices=["tip", "contact"])
+    e.add_argument("kind", choices=["tip", "contact", "puncture"])
     e.add_argument("--scenario", default=None)
-    e.add_argument("--n", type=int, default=300, help="images (tip) or sequences (contact)")
+    e.add_argument("--n", type=int, default=300, help="images (tip) or sequences (contact, puncture: use 50)")
     e.add_argument("--start", type=int, default=1000, help="offset into the held-out seed range")
     e.add_argument("--weights", default=None)
     e.add_argument("--threads", type=int, default=2)
@@ -221,9 +405,32 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--roi-px", type=int, default=128)
     u.set_defaults(func=_tune)
 
+    c = sub.add_parser("trials", help="run a cannulation campaign headless (the paper's 24-trial protocol)")
+    c.add_argument("--scenario", default=None)
+    c.add_argument("--eyes", type=int, default=4)
+    c.add_argument("--per-eye", type=int, default=6)
+    c.add_argument("--mode", choices=["autonomous", "assisted", "freehand"], default="autonomous")
+    g = c.add_mutually_exclusive_group()
+    g.add_argument("--no-mpc", action="store_true", help="every trial without MPC")
+    g.add_argument("--mpc", action="store_true", help="every trial with MPC (default: the first half without)")
+    c.add_argument("--jobs", type=int, default=1, help="eyes run in parallel processes")
+    c.add_argument("--out", required=True)
+    c.set_defaults(func=_trials)
+
+    o = sub.add_parser("console", help="serve the browser console against the simulated SHER")
+    o.add_argument("--scenario", default=None, help="scenario TOML (default: the shipped default)")
+    o.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
+    o.add_argument("--port", type=int, default=8080)
+    o.add_argument("--allow-remote", action="store_true", help="allow a --host reachable from other machines "
+                                                                 "(taking control then needs the operator passcode)")
+    o.add_argument("--passcode", default=None, help="operator passcode for --allow-remote (default: a random one, "
+                                                    "printed)")
+    o.set_defaults(func=_console)
+
     b = sub.add_parser("bench", help="time the hot paths")
     b.add_argument("--scenario", default=None)
     b.add_argument("--frames", type=int, default=200)
+    b.add_argument("--threads", type=int, default=2, help="torch threads of the perception timing")
     b.add_argument("--out", default=None, help="write the figures as JSON here")
     b.set_defaults(func=_bench)
     return p

@@ -6,7 +6,7 @@ from typing import Protocol
 
 import numpy as np
 
-from rvc.types import Frame, JointState
+from rvc.types import Frame, JointState, TipEstimate
 
 
 class Robot(Protocol):
@@ -32,3 +32,34 @@ class Microscope(Protocol):
 class Clock(Protocol):
     def now(self) -> float:
         """Seconds since the clock started."""
+
+
+class TipDetector(Protocol):
+    """Needle-tip detection (paper: needle tip detection)."""
+
+    def detect(self, frame: Frame) -> TipEstimate:
+        """Tip pixel and confidence in ``frame``."""
+
+    def reset(self) -> None:
+        """Forget the tracked tip (re-acquire on the whole frame next)."""
+
+
+class ContactDetector(Protocol):
+    """Needle-vein contact from the needle's appearance (paper: NCC contact detection)."""
+
+    def start(self, image: np.ndarray, tip_px) -> object:
+        """Take the reference appearance when lowering starts."""
+
+    def update(self, image: np.ndarray, tip_px) -> object:
+        """A reading with ``score``, ``drop`` and ``contact`` for a later image."""
+
+    def reset(self) -> None: ...
+
+
+class PunctureDetector(Protocol):
+    """Vein puncture from video (paper: recurrent CNN puncture detection)."""
+
+    def update(self, frame: Frame, tip_px) -> object:
+        """A reading with ``probability`` (None between network steps) and ``punctured``."""
+
+    def reset(self) -> None: ...

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rvc.perception.tip_net import TipNet, decode
+from rvc.perception.tip_net import TipNet, decode, for_inference, image_tensor
 from rvc.perception.weights import load_weights
 from rvc.types import Frame, TipEstimate
 
@@ -23,7 +23,7 @@ class TipDetector:
     def __init__(self, weights: Path | None = None, roi_px: int = 160, reacquire_below: float = 0.25):
         if roi_px % 32:
             raise ValueError(f"roi_px must be a multiple of 32, got {roi_px}")
-        self.net = load_weights(TipNet(), weights or DEFAULT_WEIGHTS)
+        self.net = for_inference(load_weights(TipNet(), weights or DEFAULT_WEIGHTS))
         self.roi_px = roi_px
         self.reacquire_below = reacquire_below
         self.last: TipEstimate | None = None
@@ -31,10 +31,9 @@ class TipDetector:
     def reset(self) -> None:
         self.last = None
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def _run(self, image: np.ndarray, x0: int, y0: int) -> tuple[float, float, float]:
-        x = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float() / 255.0
-        d = decode(self.net(x))[0]
+        d = decode(self.net(image_tensor(image)))[0]
         return d.u + x0, d.v + y0, d.confidence
 
     def acquire(self, frame: Frame) -> TipEstimate:

@@ -9,11 +9,14 @@ map.  The network is fully convolutional, so the same weights run on the full
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.fx.experimental.optimization import fuse
 from torchvision.models import resnet18
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -68,6 +71,19 @@ class TipNet(nn.Module):
         y = self.up0(self.up1(self.up2(self.up3(s4, s3), s2), s1), s0)
         y = self.head(y)
         return F.interpolate(y, size=(h, w), mode="bilinear", align_corners=False)[:, 0]
+
+
+def image_tensor(image: np.ndarray) -> torch.Tensor:
+    """H x W x 3 uint8 RGB -> (1, 3, H, W) float in [0, 1], channels_last (the permuted view keeps it)."""
+    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float() / 255.0
+
+
+def for_inference(net: nn.Module) -> nn.Module:
+    """An inference-only copy of ``net`` (issue 3, part 6: real time on a CPU): every
+    BatchNorm folded into the convolution before it (``torch.fx`` fuse) and the weights
+    in channels_last, the memory order oneDNN's CPU convolutions run fastest in (an image
+    permuted from H x W x 3 already is).  Same weights and outputs up to float rounding."""
+    return fuse(copy.deepcopy(net).eval()).to(memory_format=torch.channels_last)
 
 
 def marginal_logits(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

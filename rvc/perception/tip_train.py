@@ -78,6 +78,8 @@ def train_tip(train_dir: Path, out: Path, steps: int, batch: int = 12, lr: float
         sched.step()
         if step % 25 == 0 or step == steps:
             log(f"tip step {step}/{steps} loss {loss.item():.3f} ({time.time() - t0:.0f} s)")
+        if step % 200 == 0 and step < steps:  # a checkpoint, so a stopped run still leaves weights
+            save_weights(net, out)
     save_weights(net, out)
     return {"steps": steps, "batch": batch, "lr": lr, "seed": seed, "init": None if init is None else str(init),
             "train_images": len(images),

@@ -78,6 +78,7 @@ class NeedleTissue:
         self._cut_origin: np.ndarray | None = None  # kinematic tip at first contact, eye frame
         self._far_origin: np.ndarray | None = None  # kinematic tip when the tip met the inner wall
         self._release_lag = self._release_dimple = 0.0
+        self._entered = False  # the tip has been inside the lumen proper since the puncture
 
     def step(self, kin_tip_w: np.ndarray, axis_w: np.ndarray, eye_offset: np.ndarray, t: float) -> TissueState:
         """Advance to time ``t`` with the kinematic tip at ``kin_tip_w`` pointing along ``axis_w``."""
@@ -109,7 +110,7 @@ class NeedleTissue:
             return p
         if s.phase == FREE:
             s.phase, s.contact_xy = CONTACT, p[:2].copy()
-            s.contact_time = t if s.contact_time is None else s.contact_time
+            s.contact_time = t
             hit = eye.nearest_vessel(p[:2])
             s.vessel = hit.index if hit is not None and hit.distance < hit.radius else -1
             self._cut_origin = p.copy()
@@ -150,6 +151,7 @@ class NeedleTissue:
         s.puncture_tip = p - s.lag * n
         self._release_lag, self._release_dimple = s.lag, s.dimple_depth
         self._far_origin = None
+        self._entered = False
         return self._in_lumen(p, n, t)
 
     def _in_lumen(self, p, n, t):
@@ -160,19 +162,26 @@ class NeedleTissue:
         s.lag = self._release_lag * (1.0 - frac)
         s.dimple_depth = self._release_dimple * (1.0 - frac)
         tip = p - s.lag * n
-        if s.double_puncture_time is not None:
-            return tip  # through the far wall: nothing holds the tip any more
         hit = eye.nearest_vessel(tip[:2])
+        if hit is None:
+            return tip
         zc = eye.vessel_center_z(hit.point, hit.radius)
         offset = np.array([*(tip[:2] - hit.point), tip[2] - zc])
         radial = float(np.linalg.norm(offset))
         r_in = max(hit.radius - v.wall_m, 1e-6)
         if offset[2] > 0 and radial > hit.radius:  # withdrawn back out through the entry hole
-            s.phase, s.lag, s.vessel, s.dimple_depth = FREE, 0.0, -1, 0.0
+            self._release_contact()
+            s.lag, s.vessel = 0.0, -1
+            self._entered = False
             return tip
+        if s.double_puncture_time is not None:
+            return tip  # through the far wall: nothing holds the tip any more
         if radial <= r_in:
             self._far_origin = None
+            self._entered = True
             return tip
+        if not self._entered and np.linalg.norm(tip - s.puncture_tip) < 4.0 * v.wall_m:
+            return tip  # still passing through the hole it cut in the near wall
         # On the inner wall: the wall holds the tip (the needle bends) and is cut
         # only by forward travel along the needle, like the near wall.
         if self._far_origin is None:
@@ -187,10 +196,11 @@ class NeedleTissue:
 
     # ----------------------------------------------------------------- helpers
     def _release_contact(self):
+        """The needle is free again: the site's events end (damage stays on record)."""
         s = self.state
         s.phase, s.press, s.cut, s.lag = FREE, 0.0, 0.0, 0.0
-        s.dimple_depth = 0.0
-        s.contact_xy = None
+        s.dimple_depth = s.pop_intensity = 0.0
+        s.contact_xy = s.contact_time = s.puncture_time = s.puncture_tip = s.double_puncture_time = None
         self._cut_origin = None
 
     def _damage(self, what: str):

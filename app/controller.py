@@ -1,0 +1,220 @@
+"""The console's controller thread: owns the SimWorld and the ProcedureLoop and runs
+them on the wall clock (DESIGN.md: the same loop as the headless campaign).
+
+The world is stepped by the elapsed wall time in control ticks of ``CONTROL_DT``
+(control_tick, world.step, frame_cycle).  When computing is slower than real
+time the simulation lags (at most ``MAX_LAG_S`` is caught up at once) and the
+real-time factor shows it.  Operator calls are queued and run in this thread
+between ticks, so the UI never touches the loop while a tick runs and never
+stalls it; only the E-stop acts at once, from the caller's thread.  Readers
+take immutable :class:`Snapshot` objects.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from rvc.config import Scenario
+from rvc.procedure.loop import ProcedureLoop
+from rvc.procedure.navigation import Phase, ProcedureParams
+from rvc.sim.world import SimWorld
+from rvc.trials.campaign import real_detectors
+
+CONTROL_DT = 0.004  # 250 Hz control ticks
+MAX_LAG_S = 0.1  # sim time caught up per wake-up at most; beyond that the sim falls behind
+CALL_TIMEOUT_S = 2.0
+TRAIL_LEN = 3000
+RTF_WINDOW_S = 2.0
+PROCEDURE = (Phase.ALIGN, Phase.LOWER, Phase.CONTACT, Phase.INSERT, Phase.PUNCTURE, Phase.HOLD, Phase.RETRACT)
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """What the UI shows after one processed frame (all copies: safe to read from any thread)."""
+
+    seq: int
+    image: np.ndarray | None
+    record: dict | None
+    phase: Phase
+    message: str
+    goal_px: tuple[float, float] | None
+    rcm_m: np.ndarray | None
+    tool_axis: np.ndarray
+    plan_p: np.ndarray | None
+    q: np.ndarray  # true joints (3-D robot)
+    needle: np.ndarray  # true needle centreline, tip first (m)
+    trail: np.ndarray  # true tip positions since Start (m)
+    sim_t: float
+    elapsed_s: float | None  # since Start
+    rtf: float  # real-time factor of the simulation
+    rcm_max_um: float | None  # largest RCM error since Start
+    jacobian_change: float | None  # relative change of the Broyden Jacobian at its last update
+    truth_phase: str
+    events: tuple = field(default_factory=tuple)  # (t, event, message), all so far
+    error: str | None = None
+
+
+class Controller:
+    """The simulated bench and the procedure loop in one thread, driven by the wall clock."""
+
+    def __init__(self, scenario: Scenario, detectors: Callable = real_detectors, params: ProcedureParams | None = None):
+        self.world = SimWorld(scenario)
+        tip, contact, puncture = detectors(self.world)
+        self.loop = ProcedureLoop(self.world.robot, self.world.camera, tip, contact, puncture, params,
+                                  kin=self.world.kin)
+        self._calls: deque[tuple[Callable, Future]] = deque()
+        self._stop = threading.Event()
+        self._cond = threading.Condition()
+        self._trail: deque = deque(maxlen=TRAIL_LEN)
+        self._rtf_hist: deque = deque()
+        self._rcm_max: float | None = None
+        self._last_J: np.ndarray | None = None
+        self._last_updates = 0
+        self._J_change: float | None = None
+        self._error: str | None = None
+        self.gamma = getattr(contact, "gamma", self.loop.params.gamma)  # the NCC card's threshold, if it has one
+        self._seq = 0
+        self._snapshot = self._make_snapshot(None)
+        self._thread = threading.Thread(target=self._run, name="rvc-controller", daemon=True)
+
+    # ----------------------------------------------------------- thread API
+    def start(self) -> None:
+        self._thread.start()
+
+    def close(self) -> None:
+        """Stop the robot and the thread."""
+        self.loop.estop()
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=5.0)
+
+    def snapshot(self) -> Snapshot:
+        return self._snapshot
+
+    def wait_snapshot(self, after_seq: int, timeout: float) -> Snapshot:
+        """The first snapshot newer than ``after_seq`` (or the current one after ``timeout``)."""
+        with self._cond:
+            self._cond.wait_for(lambda: self._snapshot.seq > after_seq or self._stop.is_set(), timeout)
+            return self._snapshot
+
+    def call(self, fn: Callable[[ProcedureLoop], object]):
+        """Run ``fn(loop)`` in the controller thread between ticks; its result or its exception."""
+        fut: Future = Future()
+        self._calls.append((fn, fut))
+        if not self._thread.is_alive():
+            raise RuntimeError("the controller is not running")
+        return fut.result(timeout=CALL_TIMEOUT_S)
+
+    # Operator actions (the three clicks and the stops).
+    def set_goal(self, u: float, v: float) -> None:
+        self.call(lambda lp: lp.set_goal((u, v)))
+
+    def set_rcm(self) -> np.ndarray:
+        return self.call(lambda lp: lp.set_rcm(None))
+
+    def request(self, name: str) -> None:
+        self.call(lambda lp: lp.request(name))
+
+    def estop(self) -> None:
+        """Stops the robot at once, from the caller's thread (the loop's E-stop is thread-safe)."""
+        self.loop.request("estop")
+
+    # --------------------------------------------------------------- loop
+    def _run(self) -> None:
+        last = time.perf_counter()
+        debt = 0.0
+        while not self._stop.is_set():
+            now = time.perf_counter()
+            debt = min(debt + now - last, MAX_LAG_S)
+            last = now
+            self._rtf_hist.append((now, self.world.clock.now()))
+            while self._rtf_hist and now - self._rtf_hist[0][0] > RTF_WINDOW_S:
+                self._rtf_hist.popleft()
+            if debt < CONTROL_DT:
+                self._run_calls()
+                time.sleep(CONTROL_DT - debt)
+                continue
+            while debt >= CONTROL_DT and not self._stop.is_set():
+                self._tick()
+                debt -= CONTROL_DT
+
+    def _run_calls(self) -> None:
+        while self._calls:
+            fn, fut = self._calls.popleft()
+            try:
+                fut.set_result(fn(self.loop))
+            except Exception as e:  # handed back to the caller
+                fut.set_exception(e)
+
+    def _tick(self) -> None:
+        self._run_calls()
+        try:
+            self.loop.control_tick()
+            self.world.step(CONTROL_DT)
+            record = self.loop.frame_cycle()
+        except Exception as e:  # never leave the robot moving on an internal error
+            self.loop.estop()
+            self._error = f"{type(e).__name__}: {e}"
+            record = None
+        if record is not None:
+            self._publish(record)
+
+    def _rtf(self) -> float:
+        if len(self._rtf_hist) < 2:
+            return 1.0
+        (w0, s0), (w1, s1) = self._rtf_hist[0], self._rtf_hist[-1]
+        return (s1 - s0) / (w1 - w0) if w1 > w0 else 1.0
+
+    def _publish(self, record: dict) -> None:
+        st = self.loop.state
+        if st.event == "start":
+            self._trail.clear()
+            self._rcm_max = None
+        if st.phase in PROCEDURE:
+            self._trail.append(self.world.truth().tip_m)
+            if record["rcm_error_um"] is not None:
+                self._rcm_max = max(self._rcm_max or 0.0, record["rcm_error_um"])
+        J = np.asarray(record["jacobian"], float)
+        if record["broyden_updates"] != self._last_updates and self._last_J is not None:
+            self._J_change = float(np.linalg.norm(J - self._last_J) / np.linalg.norm(J))
+        self._last_J, self._last_updates = J, record["broyden_updates"]
+        snap = self._make_snapshot(record)
+        with self._cond:
+            self._snapshot = snap
+            self._cond.notify_all()
+
+    def _make_snapshot(self, record: dict | None) -> Snapshot:
+        w, lp, st = self.world, self.loop, self.loop.state
+        frame = w.camera.grab()
+        plan = lp.plan
+        pts, _ = w.needle_centerline()
+        self._seq += 1
+        return Snapshot(
+            seq=self._seq,
+            image=None if frame is None else frame.image,
+            record=record,
+            phase=st.phase,
+            message=st.message,
+            goal_px=st.goal_px,
+            rcm_m=None if st.rcm_m is None else st.rcm_m.copy(),
+            tool_axis=w.tip_pose.rotation[:, 2].copy(),
+            plan_p=None if plan is None else plan.p.copy(),
+            q=w.robot.q_true.copy(),
+            needle=pts,
+            trail=np.array(self._trail) if self._trail else np.zeros((0, 3)),
+            sim_t=w.clock.now(),
+            elapsed_s=None if st.started_t is None or st.phase not in PROCEDURE else w.clock.now() - st.started_t,
+            rtf=self._rtf(),
+            rcm_max_um=self._rcm_max,
+            jacobian_change=self._J_change,
+            truth_phase=w.truth().phase,
+            events=tuple(lp.events),
+            error=self._error,
+        )

@@ -1,0 +1,79 @@
+"""Run-time vein-puncture detection (paper: "Cannulation and Detecting Vein Puncture").
+
+Activated once the needle touches the vein, the detector is fed every camera
+frame with the tip pixel the tip detector found.  It keeps its own 7 Hz
+schedule from the frame timestamps (a step on the first frame at or after each
+tick of a 7 Hz grid, as the network was trained), crops 224 x 224 around the
+tip (kept inside the image) and steps the recurrent network with its hidden
+state carried over.  A puncture is reported once the probability reaches
+``threshold`` on ``consecutive`` network steps in a row.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from rvc.perception.puncture_net import NETWORK_HZ, PunctureNet, crop_around
+from rvc.perception.weights import load_weights
+from rvc.types import Frame
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parents[2] / "models" / "puncture_net.pt"
+PERIOD_S = 1.0 / NETWORK_HZ
+
+
+@dataclass(frozen=True)
+class PunctureReading:
+    probability: float | None  # of the latest network step (None before the first)
+    punctured: bool  # latched once detected, until reset()
+    stepped: bool  # the network ran on this frame
+
+
+class PunctureDetector:
+    def __init__(self, weights: Path | None = None, threshold: float = 0.5, consecutive: int = 1):
+        if not 0.0 < threshold < 1.0:
+            raise ValueError(f"threshold must be in (0, 1), got {threshold!r}")
+        if consecutive < 1:
+            raise ValueError(f"consecutive must be >= 1, got {consecutive!r}")
+        self.net = load_weights(PunctureNet(), weights or DEFAULT_WEIGHTS)
+        self.threshold, self.consecutive = threshold, consecutive
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the sequence: call when the insertion (contact) starts."""
+        self._hidden: torch.Tensor | None = None
+        self._due: float | None = None
+        self._last_t: float | None = None
+        self._probability: float | None = None
+        self._run = 0
+        self._punctured = False
+
+    def update(self, frame: Frame, tip_px) -> PunctureReading:
+        """Feed one camera frame and the tip pixel (u, v) in it."""
+        image = frame.image
+        if not isinstance(image, np.ndarray) or image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise ValueError(f"expected an H x W x 3 uint8 frame, got {getattr(image, 'shape', None)} "
+                             f"{getattr(image, 'dtype', type(image).__name__)}")
+        if not np.isfinite(frame.t):
+            raise ValueError(f"frame time must be finite, got {frame.t!r}")
+        if self._last_t is not None and frame.t <= self._last_t:
+            raise ValueError(f"frame time {frame.t} is not after the previous frame's {self._last_t}")
+        u, v = (float(x) for x in tip_px)
+        if not (np.isfinite(u) and np.isfinite(v)):
+            raise ValueError(f"tip pixel must be finite, got {tip_px!r}")
+        self._last_t = frame.t
+        if self._due is None:
+            self._due = frame.t
+        elif frame.t < self._due - 1e-6:
+            return PunctureReading(self._probability, self._punctured, False)
+        self._due += PERIOD_S * (np.floor((frame.t - self._due + 1e-6) / PERIOD_S) + 1)  # next tick after t
+        crop = crop_around(image, (u, v))
+        x = torch.from_numpy(np.ascontiguousarray(crop)).permute(2, 0, 1)[None].float() / 255.0
+        p, self._hidden = self.net.step(x, self._hidden)
+        self._probability = float(p[0])
+        self._run = self._run + 1 if self._probability >= self.threshold else 0
+        self._punctured = self._punctured or self._run >= self.consecutive
+        return PunctureReading(self._probability, self._punctured, True)

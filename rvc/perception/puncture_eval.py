@@ -1,0 +1,93 @@
+"""Held-out figures of the puncture detector (paper, results: puncture detected, and the
+Dz overshoot past the true puncture: mean 11 um, max 26 um; issue targets: every event
+detected, no detection before the true puncture).
+
+A sequence is anything with ``frames`` (Frames from the start of lowering),
+``tip_px`` (the crop centre per frame), ``insert_index`` (the first frame of the
+insertion: the detector is reset there, as it is activated after contact),
+``punctured`` (truth per frame), ``puncture_time``, ``speed`` and ``direction``
+(insertion along the needle axis), ``kinematic_z_m`` and ``tip_z_m`` per frame
+and ``puncture_tip_z_m``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rvc.perception.puncture_detector import PunctureDetector
+
+SWEEP_THRESHOLDS = (0.3, 0.5, 0.7, 0.9)
+SWEEP_CONSECUTIVE = (1, 2)
+
+
+def first_trigger(probs: np.ndarray, threshold: float, consecutive: int) -> int | None:
+    """Index of the network step at which ``consecutive`` steps in a row reach ``threshold``."""
+    run = 0
+    for k, p in enumerate(probs):
+        run = run + 1 if p >= threshold else 0
+        if run >= consecutive:
+            return k
+    return None
+
+
+def _stats(v) -> dict | None:
+    return {"mean": float(np.mean(v)), "median": float(np.median(v)), "max": float(np.max(v))} if len(v) else None
+
+
+def _summary(rows: list[dict]) -> dict:
+    ok = [r for r in rows if r["outcome"] == "detected"]
+    return {
+        "n": len(rows), "detected": len(ok), "early": sum(r["outcome"] == "early" for r in rows),
+        "missed": sum(r["outcome"] == "missed" for r in rows),
+        "delay_s": _stats([r["delay_s"] for r in ok]),
+        "dz_implied_um": _stats([r["dz_implied_um"] for r in ok]),
+        "dz_robot_um": _stats([r["dz_robot_um"] for r in ok]),
+        "dz_tip_um": _stats([r["dz_tip_um"] for r in ok]),
+    }
+
+
+def _score(seq, times: np.ndarray, k: int | None) -> dict:
+    """Outcome of a detection on frame ``k`` (None: never) of ``seq``."""
+    if k is None:
+        return {"outcome": "missed"}
+    if not seq.punctured[k]:
+        return {"outcome": "early", "early_by_s": float(seq.puncture_time - times[k])}
+    delay = float(times[k] - seq.puncture_time)
+    z_at_puncture = float(np.interp(seq.puncture_time, times, seq.kinematic_z_m))
+    return {"outcome": "detected", "delay_s": delay,
+            "dz_implied_um": delay * seq.speed * abs(float(seq.direction[2])) * 1e6,
+            "dz_robot_um": (z_at_puncture - float(seq.kinematic_z_m[k])) * 1e6,
+            "dz_tip_um": (seq.puncture_tip_z_m - float(seq.tip_z_m[k])) * 1e6}
+
+
+def evaluate_puncture(detector: PunctureDetector, sequences) -> dict:
+    """Run the detector frame by frame over each sequence from its insertion start; score it,
+    and sweep threshold / consecutive steps over the recorded probabilities."""
+    rows, sweep_rows = [], {(th, c): [] for th in SWEEP_THRESHOLDS for c in SWEEP_CONSECUTIVE}
+    for seq in sequences:
+        detector.reset()
+        times = np.array([f.t for f in seq.frames])
+        hit, stepped, probs = None, [], []
+        for k in range(seq.insert_index, len(seq.frames)):
+            r = detector.update(seq.frames[k], seq.tip_px[k])
+            if r.stepped:
+                stepped.append(k)
+                probs.append(r.probability)
+            if r.punctured and hit is None:
+                hit = k
+        rows.append({**_score(seq, times, hit), "release_s": float(seq.release_s), "speed_mm_s": seq.speed * 1e3,
+                     "steps": len(probs), "max_p_before": max([p for p, k in zip(probs, stepped)
+                                                              if not seq.punctured[k]], default=None)})
+        for (th, c), out in sweep_rows.items():
+            j = first_trigger(np.array(probs), th, c)
+            out.append(_score(seq, times, None if j is None else stepped[j]))
+    return {
+        **_summary(rows),
+        "threshold": detector.threshold, "consecutive": detector.consecutive,
+        "subtle_release_ge_0.15s": _summary([r for r in rows if r["release_s"] >= 0.15]),
+        "pop_release_lt_0.15s": _summary([r for r in rows if r["release_s"] < 0.15]),
+        "sweep": [{"threshold": th, "consecutive": c, **{k: v for k, v in _summary(out).items()
+                                                         if k in ("detected", "early", "missed", "delay_s", "dz_implied_um")}}
+                  for (th, c), out in sweep_rows.items()],
+        "events": rows,
+    }

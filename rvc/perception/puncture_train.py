@@ -1,0 +1,146 @@
+"""Training of the recurrent puncture network on rendered puncture events (paper:
+"Cannulation and Detecting Vein Puncture").
+
+Reads a folder written by :func:`rvc.sim.sequences.write_puncture_set` (one
+``event_NNNN.npz`` of 30 Hz 224 x 224 crops per event); it never touches the
+simulator.  Each training clip is HORIZON = 15 steps of the video sub-sampled
+from 30 Hz to 7 Hz at a random phase (the first frame at or after each step of
+a 7 Hz grid, as the run-time detector steps), taken either across the event or
+wholly before it.  A step is labelled 1 once its frame is at least one network
+period past the true puncture, i.e. 1-2 network frames after the event (the
+paper: this keeps the network from triggering early).  The loss is the paper's
+binary cross-entropy plus the reconstruction error of the training-only
+decoder.  Augmentations, the same for every frame of a clip: hue and
+brightness jitter, small shifts, rotations and mirroring; pixel dropout per
+frame.  Reproducible: a fixed seed drives every random choice.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from rvc.perception.puncture_net import CROP, HORIZON, NETWORK_HZ, PunctureNet, puncture_loss
+from rvc.perception.tip_net import TipNet
+from rvc.perception.weights import load_weights, save_weights
+
+ACROSS_P = 0.75  # share of clips that contain the labelled event (the rest end before the puncture)
+GRAD_STEPS = 6  # encoder gradients through the last 6 of the 15 steps: about 1.8x the clips per CPU second
+
+
+@dataclass
+class PunctureEvent:
+    crops: np.ndarray  # (T, 224, 224, 3) uint8
+    t: np.ndarray  # (T,) frame times, s
+    puncture_time: float
+
+
+def load_puncture_set(folder: Path, n: int | None = None) -> list[PunctureEvent]:
+    """The first ``n`` (all by default) events of a rendered puncture set."""
+    files = sorted(Path(folder).glob("event_*.npz"))[:n]
+    if not files:
+        raise ValueError(f"{folder}: no event_*.npz puncture events (render them with `rvc dataset puncture`)")
+    events = []
+    for f in files:
+        with np.load(f) as d:
+            events.append(PunctureEvent(d["crops"], d["t"], float(d["puncture_time"])))
+    return events
+
+
+def sample_clip(ev: PunctureEvent, rng: np.random.Generator, across_p: float = ACROSS_P):
+    """Frame indices (HORIZON,) of a 7 Hz clip at a random phase and its labels (HORIZON,).
+    Steps before the first frame repeat it (the needle at rest before the move)."""
+    onset = ev.puncture_time + 1.0 / NETWORK_HZ
+    if rng.uniform() < across_p and ev.t[-1] >= onset:
+        end = rng.uniform(onset, ev.t[-1])
+    else:
+        end = rng.uniform(ev.t[0], ev.puncture_time)
+    grid = end - np.arange(HORIZON)[::-1] / NETWORK_HZ
+    idx = np.clip(np.searchsorted(ev.t, grid - 1e-6), 0, len(ev.t) - 1)
+    return idx, (ev.t[idx] >= onset - 1e-9).astype(np.float32)
+
+
+def augment_clip(frames: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """One random look for a whole clip (shift, rotation, mirror, hue, brightness) and pixel dropout per frame."""
+    c = CROP / 2
+    m = cv2.getRotationMatrix2D((c, c), rng.uniform(-12, 12), rng.uniform(0.93, 1.07))
+    m[:, 2] += rng.uniform(-6, 6, 2)
+    flip, hue = rng.uniform() < 0.5, int(rng.integers(-8, 9))
+    alpha, beta = rng.uniform(0.8, 1.2), rng.uniform(-15, 15)
+    drop_p = rng.uniform(0, 0.02)
+    out = np.empty_like(frames)
+    for k, f in enumerate(frames):
+        g = cv2.warpAffine(f, m, (CROP, CROP), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        g = g[:, ::-1] if flip else g
+        hsv = cv2.cvtColor(np.ascontiguousarray(g), cv2.COLOR_RGB2HSV)
+        hsv[..., 0] = ((hsv[..., 0].astype(np.int16) + hue) % 180).astype(np.uint8)
+        g = cv2.convertScaleAbs(cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB), alpha=alpha, beta=beta)
+        g[rng.uniform(size=g.shape[:2]) < drop_p] = 0
+        out[k] = g
+    return out
+
+
+def clips_tensor(clips: np.ndarray) -> torch.Tensor:
+    """(B, T, H, W, 3) uint8 -> (B, T, 3, H, W) float in [0, 1]."""
+    return torch.from_numpy(np.ascontiguousarray(clips)).permute(0, 1, 4, 2, 3).float() / 255.0
+
+
+def encoder_from_tip_net(net: PunctureNet, tip_weights: Path) -> None:
+    """Start the puncture encoder from the tip network's ResNet-18 (trained on the same kind of images)."""
+    tip = load_weights(TipNet(), tip_weights)
+    layers = [tip.stem[0], tip.stem[1], None, None, tip.layer1, tip.layer2, tip.layer3, tip.layer4]
+    for dst, src in zip(net.encoder, layers):
+        if src is not None:
+            dst.load_state_dict(src.state_dict())
+
+
+def train_puncture(train_dir: Path, out: Path, steps: int, n: int | None = None, batch: int = 2, lr: float = 1e-3,
+                   seed: int = 0, init: Path | None = None, encoder_init: Path | None = None,
+                   grad_steps: int | None = GRAD_STEPS, save_every: int = 50, log=print) -> dict:
+    """Train from scratch (or from ``init``; or with the encoder from the tip weights ``encoder_init``),
+    saving to ``out`` every ``save_every`` steps and at the end; return training facts.  Encoder
+    gradients flow through the last ``grad_steps`` steps of each clip (None: all)."""
+    if steps < 1 or batch < 1:
+        raise ValueError(f"steps and batch must be >= 1, got steps={steps}, batch={batch}")
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    events = load_puncture_set(train_dir, n)
+    net = PunctureNet() if init is None else load_weights(PunctureNet(), init)
+    if encoder_init is not None:
+        encoder_from_tip_net(net, encoder_init)
+    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps,
+                                                pct_start=min(0.3, max(0.1, 2.0 / steps)))  # >= 2 warm-up steps
+    log(f"puncture training: {len(events)} events, {sum(len(e.t) for e in events)} frames, {steps} steps of "
+        f"{batch} clips x {HORIZON} steps (encoder gradients through the last {grad_steps or HORIZON}); checkpoints to {out} every {save_every} steps")
+    t0, recent = time.time(), []
+    net.train()
+    for step in range(1, steps + 1):
+        clips, labels = [], []
+        for e in rng.integers(0, len(events), batch):
+            idx, y = sample_clip(events[e], rng)
+            clips.append(augment_clip(events[e].crops[idx], rng))
+            labels.append(y)
+        x, y = clips_tensor(np.stack(clips)), torch.from_numpy(np.stack(labels))
+        logits, recon = net(x, reconstruct=True, grad_steps=grad_steps)
+        loss = puncture_loss(logits, y, recon, x[:, HORIZON - recon.shape[1]:])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        recent.append((loss.item(), ((logits.detach() > 0) == (y > 0.5)).float().mean().item()))
+        if step % 10 == 0 or step == steps:
+            mean_loss, acc = (float(x) for x in np.mean(recent, axis=0))
+            recent.clear()
+            log(f"puncture step {step}/{steps} loss {mean_loss:.3f} step-accuracy {acc:.3f} "
+                f"lr {sched.get_last_lr()[0]:.2e} ({time.time() - t0:.0f} s)")
+        if step % save_every == 0 or step == steps:
+            save_weights(net, out)
+    return {"steps": steps, "batch": batch, "lr": lr, "seed": seed, "events": len(events), "grad_steps": grad_steps,
+            "init": None if init is None else str(init), "encoder_init": None if encoder_init is None else str(encoder_init),
+            "final_loss": round(mean_loss, 4), "train_seconds": round(time.time() - t0, 1)}

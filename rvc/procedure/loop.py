@@ -1,0 +1,273 @@
+"""The procedure loop: detectors, navigation, RCM optimiser, tracker and robot
+(paper, Fig. workflow; DESIGN.md: the same loop on the sim clock and the wall clock).
+
+Two entry points are called by whoever owns the clock:
+
+* :meth:`ProcedureLoop.frame_cycle` once per delivered camera frame: tip,
+  contact and puncture detection, one step of the navigation state machine,
+  and (re)planning of the RCM-constrained trajectory (every frame in MPC mode,
+  once per waypoint otherwise);
+* :meth:`ProcedureLoop.control_tick` at the control rate: encoders in, the
+  trajectory tracker's joint velocities out.
+
+The loop only sees the :class:`~rvc.interfaces.Robot` and
+:class:`~rvc.interfaces.Microscope` protocols and the detectors; every frame
+it appends a record (state, tip estimate, goal, Jacobian, NCC, puncture
+probability, joints, RCM error from the kinematics) to :attr:`records`.
+Operator requests arrive thread-safely through :meth:`request`; the E-stop
+stops the robot at once, inside the caller's thread.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+from collections import deque
+from typing import Callable
+
+import numpy as np
+
+from rvc.control.rcm_trajectory import RcmTrajectoryOptimizer, Trajectory, rcm_error_m, rcm_goal_rotation
+from rvc.control.tracker import TrajectoryTracker
+from rvc.interfaces import ContactDetector, Microscope, PunctureDetector, Robot, TipDetector
+from rvc.procedure import navigation as nav
+from rvc.robot.kinematics import SherKinematics
+
+DONE_TOL_M = 3e-6  # the waypoint is reached when the tip is this close and at rest
+REST_SPEED_M_S = 30e-6
+MIN_MOVE_S = 0.15
+
+
+class ProcedureLoop:
+    def __init__(self, robot: Robot, camera: Microscope, tip: TipDetector, contact: ContactDetector,
+                 puncture: PunctureDetector, params: nav.ProcedureParams | None = None,
+                 kin: SherKinematics | None = None, optimizer: RcmTrajectoryOptimizer | None = None,
+                 image_size: tuple[int, int] = (640, 480)):
+        self.robot, self.camera = robot, camera
+        self.tip_detector, self.contact_detector, self.puncture_detector = tip, contact, puncture
+        self.params = params or nav.ProcedureParams()
+        self.kin = kin or SherKinematics()
+        self.optimizer = optimizer or RcmTrajectoryOptimizer(n_traj=self.params.n_traj)
+        self.tracker = TrajectoryTracker(self.kin)
+        self.image_size = image_size
+        self.state = nav.NavState()
+        self.plan: Trajectory | None = None
+        self.plan_started: float = 0.0
+        self.records: list[dict] = []
+        self.events: list[tuple[float, str, str]] = []  # (t, event, message)
+        self._lock = threading.RLock()
+        self._requests: deque[str] = deque()
+        self._estopped = False
+        self._history: deque = deque(maxlen=400)  # encoder readings for interpolation at frame times
+        self._last_frame_t: float | None = None
+        self._qd_sent = np.zeros(5)
+        self._last_tip = None
+        self._ncc = None
+        self._puncture = None
+        self._solve_ms: float | None = None
+        self._read()
+
+    # ------------------------------------------------------------ operator API
+    def set_goal(self, goal_px) -> None:
+        """Click 1: the goal pixel (ValueError if outside the image or not allowed now)."""
+        u, v = (float(c) for c in goal_px)
+        w, h = self.image_size
+        if not (0 <= u < w and 0 <= v < h):
+            raise ValueError(f"goal pixel ({u:.1f}, {v:.1f}) is outside the {w}x{h} image")
+        with self._lock:
+            self.state = nav.set_goal(self.state, (u, v))
+
+    def set_rcm(self, rcm_m=None) -> np.ndarray:
+        """Click 2: the RCM point; ``None`` puts it ``rcm_distance_m`` up the tool axis from the tip."""
+        with self._lock:
+            if rcm_m is None:
+                pose = self.kin.tip_pose(self._read().q)
+                rcm_m = nav.rcm_from_tip(pose.translation, pose.rotation[:, 2], self.params)
+            self.state = nav.set_rcm(self.state, rcm_m)
+            return self.state.rcm_m.copy()
+
+    def request(self, name: str) -> None:
+        """Queue an operator request (start, stop, retract, reset) for the next frame; E-stop acts now."""
+        if name not in nav.REQUESTS:
+            raise ValueError(f"unknown request {name!r}; expected one of {', '.join(nav.REQUESTS)}")
+        if name == "estop":
+            self.estop()
+        with self._lock:
+            self._requests.append(name)
+
+    def estop(self) -> None:
+        """Zero commanded velocity at once and latch until a reset."""
+        self._estopped = True
+        self.robot.stop()
+        self._qd_sent = np.zeros(5)
+        with self._lock:
+            self.plan = None
+
+    # ------------------------------------------------------------------ cycles
+    def _read(self):
+        js = self.robot.read_state()
+        if not self._history or js.t > self._history[-1].t:
+            self._history.append(js)
+        return js
+
+    def _q_at(self, t: float) -> np.ndarray:
+        """Encoder joints interpolated at time ``t`` (the frame's capture time)."""
+        hist = self._history
+        if t <= hist[0].t:
+            return hist[0].q.copy()
+        for a, b in zip(reversed(list(hist)[:-1]), reversed(hist)):
+            if a.t <= t:
+                if b.t - a.t > 0.05:  # a gap in the readings: no interpolation across it
+                    return (a if t - a.t < b.t - t else b).q.copy()
+                w = 0.0 if b.t == a.t else min((t - a.t) / (b.t - a.t), 1.0)
+                return a.q + w * (b.q - a.q)
+        return hist[-1].q.copy()
+
+    def _speed(self) -> float:
+        """Tip speed over the last ~20 ms of encoder readings."""
+        hist = self._history
+        now = hist[-1]
+        old = next((s for s in reversed(hist) if now.t - s.t >= 0.02), hist[0])
+        if now.t <= old.t:
+            return 0.0
+        p1, p0 = self.kin.tip_pose(now.q).translation, self.kin.tip_pose(old.q).translation
+        return float(np.linalg.norm(p1 - p0) / (now.t - old.t))
+
+    def control_tick(self) -> np.ndarray:
+        """Encoders in, tracker joint velocities out (zero without a plan or after an E-stop)."""
+        js = self._read()
+        with self._lock:
+            plan = self.plan
+        if self._estopped or plan is None:
+            qd = np.zeros(5)
+            if np.any(self._qd_sent):
+                self.robot.stop()
+            self._qd_sent = qd
+            return qd
+        qd, _ = self.tracker.joint_velocities(js.q, plan)
+        self._qd_sent = np.asarray(self.robot.command_velocity(qd), dtype=float)
+        return self._qd_sent
+
+    def _motion_done(self, q: np.ndarray) -> bool:
+        if self._speed() > REST_SPEED_M_S:
+            return False
+        if self.plan is None:
+            return True
+        return bool(np.linalg.norm(self.kin.tip_pose(q).translation - self.plan.p[-1]) < DONE_TOL_M)
+
+    def _plan_to(self, waypoint: np.ndarray, duration_s: float, t_now: float) -> None:
+        js = self._history[-1]
+        pose = self.kin.tip_pose(js.q)
+        V0 = self.kin.body_jacobian(js.q) @ self._qd_sent
+        R_goal = rcm_goal_rotation(self.kin, js.q, waypoint, self.state.rcm_m)
+        t0 = time.perf_counter()
+        plan = self.optimizer.solve(pose.translation, pose.rotation, V0, waypoint, R_goal, self.state.rcm_m,
+                                    max(duration_s, MIN_MOVE_S))
+        self._solve_ms = (time.perf_counter() - t0) * 1e3
+        if not plan.success:
+            raise RuntimeError("the RCM trajectory optimiser did not converge")
+        self.plan, self.plan_started = plan, t_now
+
+    def frame_cycle(self) -> dict | None:
+        """Process the newest frame if there is one; returns its record."""
+        frame = self.camera.grab()
+        if frame is None or (self._last_frame_t is not None and frame.t <= self._last_frame_t):
+            return None
+        self._last_frame_t = frame.t
+        js = self._read()
+        with self._lock:
+            request = self._requests.popleft() if self._requests else None
+            if request == "reset":
+                self._estopped = False
+            return self._process(frame, js, request)
+
+    def _process(self, frame, js, request: str | None) -> dict:
+        p = self.params
+        tip = self.tip_detector.detect(frame)
+        if tip.confidence >= p.min_tip_confidence:
+            self._last_tip = tip
+        crop_px = (self._last_tip.u, self._last_tip.v) if self._last_tip is not None else (tip.u, tip.v)
+        phase = self.state.phase
+        self._ncc = self.contact_detector.update(frame.image, crop_px) if (
+            self.state.contact_armed and phase in (nav.Phase.ALIGN, nav.Phase.LOWER)) else None
+        self._puncture = self.puncture_detector.update(frame, crop_px) if phase is nav.Phase.INSERT else None
+        q_frame = self._q_at(frame.t)
+        pose_frame = self.kin.tip_pose(q_frame)
+        obs = nav.Observation(
+            t=frame.t, tip_xyz=pose_frame.translation.copy(), tip_axis=pose_frame.rotation[:, 2].copy(), tip=tip,
+            contact=bool(self._ncc is not None and self._ncc.contact),
+            puncture=bool(self._puncture is not None and self._puncture.punctured),
+            motion_done=self._motion_done(js.q), request=request)
+        self.state, cmd = nav.step(self.state, obs, p)
+        self._solve_ms = None
+        try:
+            self._act(cmd, frame, crop_px, js.t)
+        except (RuntimeError, ValueError) as e:
+            self.state, _ = nav.abort(self.state, frame.t, str(e))
+            self._stop_motion()
+        if self.state.event:
+            self.events.append((frame.t, self.state.event, self.state.message))
+        record = self._record(frame.t, js, tip)
+        self.records.append(record)
+        return record
+
+    def _stop_motion(self) -> None:
+        self.plan = None
+        self.robot.stop()
+        self._qd_sent = np.zeros(5)
+
+    def _act(self, cmd: nav.Command, frame, crop_px, t_now: float) -> None:
+        if cmd.start_contact:
+            self.contact_detector.start(frame.image, crop_px)
+        if cmd.start_puncture:
+            self.puncture_detector.reset()
+        if cmd.motion == "stop":
+            self._stop_motion()
+        elif cmd.motion == "move":
+            here = self.kin.tip_pose(self._history[-1].q).translation
+            self._plan_to(cmd.waypoint, float(np.linalg.norm(cmd.waypoint - here)) / cmd.speed_m_s, t_now)
+        elif self.params.mpc and self.plan is not None and self.state.phase in nav.ACTIVE:
+            here = self.kin.tip_pose(self._history[-1].q).translation
+            goal = self.plan.p[-1]
+            left = self.plan.t[-1] - (t_now - self.plan_started)
+            if np.linalg.norm(goal - here) > DONE_TOL_M:  # MPC: re-plan from the measured state
+                self._plan_to(goal, left, t_now)
+
+    def _record(self, t: float, js, tip) -> dict:
+        st = self.state
+        pose = self.kin.tip_pose(js.q)
+        rcm = None if st.rcm_m is None else rcm_error_m(pose.translation, pose.rotation, st.rcm_m)
+        err = None if st.goal_px is None else float(np.hypot(st.goal_px[0] - tip.u, st.goal_px[1] - tip.v))
+        return {
+            "t": t,
+            "phase": st.phase.value,
+            "event": st.event,
+            "message": st.message,
+            "tip_px": [tip.u, tip.v],
+            "tip_confidence": tip.confidence,
+            "goal_px": None if st.goal_px is None else list(st.goal_px),
+            "pixel_error": err,
+            "jacobian": st.servo.J.ravel().tolist(),
+            "broyden_updates": st.servo.updates,
+            "ncc_score": None if self._ncc is None else self._ncc.score,
+            "ncc_drop": None if self._ncc is None else self._ncc.drop,
+            "ncc_roi": None if self._ncc is None else list(self._ncc.roi),
+            "puncture_probability": None if self._puncture is None else self._puncture.probability,
+            "q": js.q.tolist(),
+            "tip_m": pose.translation.tolist(),
+            "rcm_error_um": None if rcm is None else rcm * 1e6,
+            "waypoint_m": None if st.waypoint is None else st.waypoint.tolist(),
+            "solve_ms": self._solve_ms,
+        }
+
+    # --------------------------------------------------------------- headless
+    def run(self, advance: Callable[[float], None], now: Callable[[], float], until: Callable[["ProcedureLoop"], bool],
+            max_s: float, control_dt: float = 0.004) -> None:
+        """Drive the loop on a simulation clock: ``advance(dt)`` steps the world."""
+        end = now() + max_s
+        while now() < end:
+            self.control_tick()
+            advance(control_dt)
+            if self.frame_cycle() is not None and until(self):
+                return

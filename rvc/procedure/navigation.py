@@ -1,0 +1,323 @@
+"""Navigation logic as a pure step function (paper, "Navigation Logic", Table II).
+
+``step(state, observation, params) -> (state, command)`` is called once per
+camera frame.  It aligns the needle tip with the clicked goal pixel by XY
+visual servoing (to within ``alpha``), lowers it in ``eta`` steps along robot Z
+and re-aligns whenever the drift exceeds ``alpha``, stops at the NCC contact,
+inserts along the needle axis, stops at the detected puncture and holds for the
+injection.  It never touches a robot: the loop turns the returned waypoints
+into RCM-constrained trajectories and the E-stop is acted on by the loop at
+once, before this function sees it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+
+from rvc.control.visual_servo import BroydenJacobian, ServoParams, observe, restart_reference, servo_step
+from rvc.types import TipEstimate
+
+
+class Phase(str, Enum):
+    IDLE = "idle"
+    READY = "ready"
+    ALIGN = "align"
+    LOWER = "lower"
+    CONTACT = "contact"
+    INSERT = "insert"
+    PUNCTURE = "puncture"
+    HOLD = "hold"
+    RETRACT = "retract"
+    ABORTED = "aborted"
+    ESTOPPED = "estopped"
+
+
+ACTIVE = (Phase.ALIGN, Phase.LOWER, Phase.CONTACT, Phase.INSERT, Phase.PUNCTURE, Phase.RETRACT)
+REQUESTS = ("start", "stop", "estop", "retract", "reset")
+
+
+@dataclass(frozen=True)
+class ProcedureParams:
+    """Every parameter of the paper's Table II, and the speeds and limits around them."""
+
+    alpha_px: float = 1.0  # goal error tolerance
+    beta: float = 0.5  # Broyden step size
+    eta_m: float = 40e-6  # lowering step along robot Z
+    n_traj: int = 64  # trajectory waypoints
+    gamma: float = 0.18  # NCC contact threshold
+    mpc: bool = True  # re-plan every cycle (and re-target the XY servo every frame)
+    align_speed_m_s: float = 0.5e-3
+    lower_speed_m_s: float = 0.2e-3
+    insert_speed_m_s: float = 0.1e-3
+    max_align_step_m: float = 0.5e-3  # one servo waypoint at most this far
+    settle_frames: int = 3  # frames averaged at rest before judging alignment
+    contact_settle_s: float = 0.1  # pause between contact and insertion
+    max_lowering_m: float = 3.0e-3  # no contact within this much lowering -> abort
+    max_insertion_m: float = 150e-6  # hard cap on insertion past contact (never reaches the far wall)
+    min_tip_confidence: float = 0.3
+    tip_lost_s: float = 0.5  # tip unseen this long while servoing -> abort
+    time_limit_s: float = 180.0
+    retract_m: float = 0.5e-3
+    rcm_distance_m: float = 0.02  # virtual RCM this far up the tool axis (paper's experiments)
+
+    def __post_init__(self):
+        positive = [f.name for f in dataclasses.fields(self) if f.name != "mpc"]
+        for name in positive:
+            value = getattr(self, name)
+            if not np.isfinite(value) or value <= 0:
+                raise ValueError(f"procedure parameter {name} must be finite and > 0, got {value!r}")
+        if not 0 < self.gamma < 1 or not 0 < self.beta <= 1:
+            raise ValueError(f"need 0 < gamma < 1 and 0 < beta <= 1, got gamma={self.gamma}, beta={self.beta}")
+        if int(self.settle_frames) != self.settle_frames or int(self.n_traj) != self.n_traj:
+            raise ValueError("settle_frames and n_traj must be integers")
+
+    @property
+    def servo(self) -> ServoParams:
+        return ServoParams(beta=self.beta)
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What the loop measured for one camera frame (all at the frame's capture time)."""
+
+    t: float
+    tip_xyz: np.ndarray  # kinematic tip position from the encoders (m, robot frame)
+    tip_axis: np.ndarray  # tool axis r_z (unit, robot frame)
+    tip: TipEstimate | None = None
+    contact: bool = False  # NCC detector fired on this frame
+    puncture: bool = False  # puncture detector fired on this frame
+    motion_done: bool = True  # the tracker has reached the current waypoint and is at rest
+    request: str | None = None  # operator: start, stop, estop, retract, reset
+
+
+@dataclass(frozen=True)
+class Command:
+    """What the loop must do now: keep tracking (``none``), plan to ``waypoint``, or stop."""
+
+    motion: str = "none"  # none | move | stop
+    waypoint: np.ndarray | None = None
+    speed_m_s: float = 0.0
+    start_contact: bool = False  # take the NCC template now (lowering starts)
+    start_puncture: bool = False  # arm the puncture detector (insertion starts)
+
+
+@dataclass(frozen=True)
+class NavState:
+    phase: Phase = Phase.IDLE
+    goal_px: tuple[float, float] | None = None
+    rcm_m: np.ndarray | None = None
+    servo: BroydenJacobian = field(default_factory=BroydenJacobian.initial)
+    recent_px: tuple[tuple[float, float], ...] = ()  # tip estimates since the last XY move
+    waypoint: np.ndarray | None = None
+    started_t: float | None = None
+    phase_t: float = 0.0
+    lower_start_z: float | None = None
+    contact_xyz: np.ndarray | None = None
+    tip_seen_t: float | None = None
+    contact_armed: bool = False
+    message: str = ""
+    event: str | None = None  # what happened on the last step, for logs and notifications
+
+
+def set_goal(state: NavState, goal_px) -> NavState:
+    """Click 1: the goal pixel on the target vein (only before a procedure)."""
+    if state.phase not in (Phase.IDLE, Phase.READY):
+        raise ValueError(f"the goal can only be set before Start (now {state.phase.value})")
+    u, v = (float(c) for c in goal_px)
+    if not (np.isfinite(u) and np.isfinite(v)):
+        raise ValueError(f"goal pixel must be finite, got {goal_px!r}")
+    return _readiness(dataclasses.replace(state, goal_px=(u, v)))
+
+
+def set_rcm(state: NavState, rcm_m) -> NavState:
+    """Click 2: the RCM (sclera entry) point in the robot frame (only before a procedure)."""
+    if state.phase not in (Phase.IDLE, Phase.READY):
+        raise ValueError(f"the RCM point can only be set before Start (now {state.phase.value})")
+    p = np.array(rcm_m, dtype=float)
+    if p.shape != (3,) or not np.all(np.isfinite(p)):
+        raise ValueError(f"RCM point must be 3 finite coordinates, got {rcm_m!r}")
+    return _readiness(dataclasses.replace(state, rcm_m=p))
+
+
+def rcm_from_tip(tip_xyz, tip_axis, params: ProcedureParams) -> np.ndarray:
+    """The default virtual RCM: ``rcm_distance_m`` up the tool axis from the tip."""
+    return np.asarray(tip_xyz, float) - params.rcm_distance_m * np.asarray(tip_axis, float)
+
+
+def _readiness(state: NavState) -> NavState:
+    ready = state.goal_px is not None and state.rcm_m is not None
+    return dataclasses.replace(state, phase=Phase.READY if ready else Phase.IDLE)
+
+
+def _enter(state: NavState, phase: Phase, t: float, event: str | None = None, **changes) -> NavState:
+    return dataclasses.replace(state, phase=phase, phase_t=t, event=event or phase.value, **changes)
+
+
+def abort(state: NavState, t: float, why: str) -> tuple[NavState, Command]:
+    """Stop and hold, saying why (a safe, explained stop)."""
+    return _enter(state, Phase.ABORTED, t, "aborted", message=why, waypoint=None), Command("stop")
+
+
+def _tip_px(obs: Observation, params: ProcedureParams) -> np.ndarray | None:
+    if obs.tip is None or obs.tip.confidence < params.min_tip_confidence:
+        return None
+    return np.array([obs.tip.u, obs.tip.v])
+
+
+def _move(state: NavState, waypoint: np.ndarray, speed: float, **flags) -> tuple[NavState, Command]:
+    return dataclasses.replace(state, waypoint=waypoint, recent_px=()), Command("move", waypoint, speed, **flags)
+
+
+def step(state: NavState, obs: Observation, params: ProcedureParams) -> tuple[NavState, Command]:
+    """One camera frame of the navigation logic (pure: no side effects)."""
+    state = dataclasses.replace(state, event=None)
+    req = obs.request
+    if req is not None and req not in REQUESTS:
+        raise ValueError(f"unknown operator request {req!r}; expected one of {', '.join(REQUESTS)}")
+    if req == "estop":
+        return _enter(state, Phase.ESTOPPED, obs.t, "estop", message="E-stop", waypoint=None), Command("stop")
+    if req == "reset":
+        if state.phase in ACTIVE:
+            return dataclasses.replace(state, message="reset refused: stop the procedure first"), Command()
+        return _readiness(_enter(state, Phase.IDLE, obs.t, "reset", goal_px=None, message="", waypoint=None,
+                                 contact_xyz=None, lower_start_z=None, contact_armed=False)), Command("stop")
+    if req == "stop" and state.phase in ACTIVE:
+        return abort(state, obs.t, "stopped by the operator")
+    if req == "start":
+        if state.phase is not Phase.READY:
+            why = "a procedure is already running" if state.phase in ACTIVE else "set the goal and the RCM point first"
+            return dataclasses.replace(state, message=f"start refused: {why}"), Command()
+        state = _enter(state, Phase.ALIGN, obs.t, "start", started_t=obs.t, tip_seen_t=obs.t, message="",
+                       servo=restart_reference(state.servo), recent_px=(), contact_armed=False)
+    if req == "retract":
+        if state.phase not in (Phase.HOLD, Phase.ABORTED):
+            return dataclasses.replace(state, message="retract is for after a hold or an abort"), Command()
+        wp = obs.tip_xyz - params.retract_m * obs.tip_axis
+        return _move(_enter(state, Phase.RETRACT, obs.t, "retract", message=""), wp, params.insert_speed_m_s * 3)
+
+    if state.phase in ACTIVE and state.phase is not Phase.RETRACT and state.started_t is not None:
+        if obs.t - state.started_t > params.time_limit_s:
+            return abort(state, obs.t, f"procedure time limit of {params.time_limit_s:.0f} s reached")
+    handler = _HANDLERS.get(state.phase)
+    return handler(state, obs, params) if handler else (state, Command())
+
+
+def _servoing_tip(state: NavState, obs: Observation, params: ProcedureParams):
+    """The tip pixel for servoing, or an abort/stop when it is lost."""
+    px = _tip_px(obs, params)
+    if px is None:
+        if obs.t - (state.tip_seen_t if state.tip_seen_t is not None else obs.t) > params.tip_lost_s:
+            return None, abort(state, obs.t, f"needle tip lost for more than {params.tip_lost_s:.1f} s")
+        return None, (dataclasses.replace(state, message="tip not seen: holding"), Command("stop"))
+    return px, None
+
+
+def _settled_px(state: NavState, obs: Observation, px: np.ndarray, params: ProcedureParams):
+    """Add this frame's tip pixel while at rest; the mean once ``settle_frames`` are in."""
+    if not obs.motion_done:
+        return state, None
+    recent = state.recent_px + ((float(px[0]), float(px[1])),)
+    state = dataclasses.replace(state, recent_px=recent)
+    if len(recent) < params.settle_frames:
+        return state, None
+    return state, np.mean(recent[-params.settle_frames:], axis=0)
+
+
+def _align(state: NavState, obs: Observation, params: ProcedureParams):
+    if state.contact_armed and obs.contact:  # contact while re-aligning during the lowering
+        return _enter(state, Phase.CONTACT, obs.t, "contact", contact_xyz=obs.tip_xyz.copy(), waypoint=None), Command("stop")
+    px, stop = _servoing_tip(state, obs, params)
+    if stop:
+        return stop
+    state = dataclasses.replace(state, tip_seen_t=obs.t, servo=observe(state.servo, obs.tip_xyz, px, params.servo))
+    goal = np.array(state.goal_px)
+    if params.mpc and not obs.motion_done and np.linalg.norm(goal - px) > 3 * params.alpha_px:
+        return _servo_move(state, obs, px, params)
+    state, mean = _settled_px(state, obs, px, params)
+    if mean is None:
+        return state, Command()
+    if np.linalg.norm(goal - mean) <= params.alpha_px:
+        start_contact = not state.contact_armed
+        z0 = state.lower_start_z if state.lower_start_z is not None else float(obs.tip_xyz[2])
+        state = _enter(state, Phase.LOWER, obs.t, "aligned" if start_contact else "realigned",
+                       contact_armed=True, lower_start_z=z0, servo=restart_reference(state.servo))
+        return _move(state, obs.tip_xyz - np.array([0, 0, params.eta_m]), params.lower_speed_m_s,
+                     start_contact=start_contact)
+    return _servo_move(state, obs, mean, params)
+
+
+def _servo_move(state: NavState, obs: Observation, tip_px: np.ndarray, params: ProcedureParams):
+    """XY waypoint p + [J^-1 (i_goal - i_tt), 0] (paper eq. visual_servoing)."""
+    dp = servo_step(state.servo, state.goal_px, tip_px, params.servo, params.max_align_step_m)
+    return _move(state, obs.tip_xyz + np.array([dp[0], dp[1], 0.0]), params.align_speed_m_s)
+
+
+def _lower(state: NavState, obs: Observation, params: ProcedureParams):
+    """eta steps along robot Z (paper eq. needle_lowering); back to ALIGN when the drift exceeds alpha.
+
+    Without MPC each step starts from rest after the drift was judged on
+    ``settle_frames`` frames; with MPC the next step is queued before the last
+    one ends and the drift is judged on a rolling mean, so the needle descends
+    smoothly (the tip barely moves in the image during Z motion).
+    """
+    if obs.contact:
+        return _enter(state, Phase.CONTACT, obs.t, "contact", contact_xyz=obs.tip_xyz.copy(), waypoint=None), Command("stop")
+    if state.lower_start_z - obs.tip_xyz[2] > params.max_lowering_m:
+        return abort(state, obs.t, f"no contact within {params.max_lowering_m * 1e3:.1f} mm of lowering")
+    px, stop = _servoing_tip(state, obs, params)
+    if stop:
+        return stop
+    state = dataclasses.replace(state, tip_seen_t=obs.t)
+    if params.mpc:
+        recent = (state.recent_px + ((float(px[0]), float(px[1])),))[-params.settle_frames:]
+        state = dataclasses.replace(state, recent_px=recent)
+        mean = np.mean(recent, axis=0) if len(recent) == params.settle_frames else None
+    else:
+        state, mean = _settled_px(state, obs, px, params)
+    if mean is None:
+        return state, Command()
+    if np.linalg.norm(np.array(state.goal_px) - mean) > params.alpha_px:
+        state = _enter(state, Phase.ALIGN, obs.t, "drift", servo=restart_reference(state.servo))
+        return _servo_move(state, obs, mean, params)
+    if not params.mpc:
+        return _move(state, obs.tip_xyz - np.array([0, 0, params.eta_m]), params.lower_speed_m_s)
+    if state.waypoint is not None and obs.tip_xyz[2] - state.waypoint[2] > params.eta_m / 2:
+        return state, Command()
+    base = obs.tip_xyz if state.waypoint is None else state.waypoint
+    wp = base - np.array([0, 0, params.eta_m])
+    return dataclasses.replace(state, waypoint=wp), Command("move", wp, params.lower_speed_m_s)
+
+
+def _contact(state: NavState, obs: Observation, params: ProcedureParams):
+    if obs.t - state.phase_t < params.contact_settle_s:
+        return state, Command()
+    wp = state.contact_xyz + params.max_insertion_m * obs.tip_axis
+    return _move(_enter(state, Phase.INSERT, obs.t, "insert"), wp, params.insert_speed_m_s, start_puncture=True)
+
+
+def _insert(state: NavState, obs: Observation, params: ProcedureParams):
+    if obs.puncture:
+        return _enter(state, Phase.PUNCTURE, obs.t, "puncture", waypoint=None), Command("stop")
+    if obs.motion_done and obs.t - state.phase_t > 0.5:
+        return abort(state, obs.t, f"insertion cap of {params.max_insertion_m * 1e6:.0f} um reached "
+                                    "without a detected puncture")
+    return state, Command()
+
+
+def _puncture(state: NavState, obs: Observation, params: ProcedureParams):
+    return _enter(state, Phase.HOLD, obs.t, "hold", message="holding for injection"), Command("stop")
+
+
+def _retract(state: NavState, obs: Observation, params: ProcedureParams):
+    if obs.motion_done and obs.t - state.phase_t > 0.2:
+        return _readiness(_enter(state, Phase.IDLE, obs.t, "retracted", goal_px=None, waypoint=None,
+                                 contact_xyz=None, lower_start_z=None, contact_armed=False)), Command("stop")
+    return state, Command()
+
+
+_HANDLERS = {Phase.ALIGN: _align, Phase.LOWER: _lower, Phase.CONTACT: _contact, Phase.INSERT: _insert,
+             Phase.PUNCTURE: _puncture, Phase.RETRACT: _retract}

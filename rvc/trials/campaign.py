@@ -1,0 +1,293 @@
+"""Headless cannulation campaigns on the simulated bench (paper, Experiments).
+
+The protocol of the paper: several eyes (seeds), several target sites per eye
+performed back to back without resetting the eye, the robot or the Broyden
+Jacobian; the first half of the trials without MPC (slower, closer start) and
+the second half with MPC.  The surgeon's clicks are simulated: the goal is the
+projection of a visible vein point near the needle, the RCM point 2 cm up the
+tool axis.  Every metric comes from the simulator's ground truth, never from
+the controller's estimates.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from rvc.config import Scenario
+from rvc.control.rcm_trajectory import rcm_error_m
+from rvc.procedure.loop import ProcedureLoop
+from rvc.procedure.navigation import Phase, ProcedureParams
+from rvc.sim.eye import VEIN
+from rvc.sim.microscope import project
+from rvc.sim.world import SimWorld
+
+CONTROL_DT = 0.004
+TRIAL_LIMIT_S = 150.0
+SUCCESS_XY_UM = 30.0
+EDGE_PX = 60  # simulated clicks stay this far inside the image
+NO_MPC_PARAMS = dict(mpc=False, align_speed_m_s=0.25e-3, lower_speed_m_s=0.1e-3)
+
+
+def real_detectors(world: SimWorld):
+    """The shipped perception: tip network, NCC contact detector (tuned card), puncture network."""
+    from rvc.perception.contact import NccContactDetector
+    from rvc.perception.puncture_detector import PunctureDetector
+    from rvc.perception.tip_detector import TipDetector
+
+    card = json.loads((Path(__file__).resolve().parents[2] / "models" / "contact_ncc.json").read_text())
+    return (TipDetector(), NccContactDetector(card["gamma"], card["template_px"], card["roi_px"]), PunctureDetector())
+
+
+def simulated_click(world: SimWorld, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The surgeon's goal click: a vein point in view, running along the needle heading.
+
+    Returns the point on the vein's top surface (world, m) and its pixel.
+    """
+    heading = world.tip_pose.rotation[:2, 2] / np.linalg.norm(world.tip_pose.rotation[:2, 2])
+    points, pixels = [], []
+    for v in world.eye.vessels:
+        if v.kind != VEIN:
+            continue
+        tang = np.gradient(v.xy, axis=0)
+        tang /= np.linalg.norm(tang, axis=1, keepdims=True)
+        for x, y in v.xy[np.abs(tang @ heading) > 0.7]:
+            p = np.array([x, y, world.eye.surface_z((x, y))])
+            u, vv = project(world.camera_state, p[None])[0]
+            if EDGE_PX <= u <= 640 - EDGE_PX and EDGE_PX <= vv <= 480 - EDGE_PX:
+                points.append(p)
+                pixels.append((u, vv))
+    if not points:
+        raise RuntimeError(f"eye seed {world.scenario.seed}: no vein in view runs along the needle")
+    k = int(rng.integers(len(points)))
+    return points[k], np.array(pixels[k])
+
+
+def operator_preposition(world: SimWorld, target: np.ndarray, rng: np.random.Generator, distance_m: tuple[float, float],
+                         height_m: tuple[float, float] = (0.3e-3, 0.6e-3)) -> None:
+    """The operator brings the needle roughly above the retina near the target before the clicks
+    (paper, Experiments), jogging the SHER stages through its velocity interface."""
+    q = world.robot.q_true.copy()
+    for _ in range(100):
+        ang = rng.uniform(0, 2 * np.pi)
+        xy = target[:2] + rng.uniform(*distance_m) * np.array([np.cos(ang), np.sin(ang)])
+        start = np.array([xy[0], xy[1], world.eye.surface_z(xy) + rng.uniform(*height_m)])
+        u, v = project(world.camera_state, start[None])[0]
+        if EDGE_PX <= u <= 640 - EDGE_PX and EDGE_PX <= v <= 480 - EDGE_PX:
+            break
+    else:
+        raise RuntimeError(f"eye seed {world.scenario.seed}: no start position in view near the target")
+    q_goal = q.copy()
+    q_goal[:3] += start - world.kin.tip_pose(q).translation
+    q_goal = world.kin.clip_to_limits(q_goal)
+    for _ in range(int(20.0 / CONTROL_DT)):
+        err = q_goal - world.robot.q_true
+        if np.max(np.abs(err[:3])) < 1e-6:
+            break
+        world.robot.command_velocity(np.clip(4.0 * err, -2e-3, 2e-3))
+        world.step(CONTROL_DT)
+    world.robot.stop()
+    world.step(0.2)
+
+
+class TrialRecorder:
+    """Ground truth sampled every control tick: the trial's metrics."""
+
+    def __init__(self, world: SimWorld, loop: ProcedureLoop):
+        self.world, self.loop = world, loop
+        self.rcm_max = 0.0
+        self.contact_kin = None  # kinematic tip at the true first contact
+        self.contact_t = None
+        self.contact_px = None
+        self.puncture_kin = None
+        self.truth_rows: list[dict] = []
+
+    def tick(self) -> None:
+        w = self.world
+        g = w.truth()
+        pose = w.tip_pose
+        if self.loop.state.rcm_m is not None and self.loop.state.phase not in (Phase.IDLE, Phase.READY):
+            self.rcm_max = max(self.rcm_max, rcm_error_m(pose.translation, pose.rotation, self.loop.state.rcm_m))
+        if self.contact_kin is None and g.contact:
+            self.contact_kin, self.contact_t, self.contact_px = pose.translation.copy(), g.t, g.tip_px.copy()
+        if self.puncture_kin is None and g.punctured:
+            self.puncture_kin = pose.translation.copy()
+
+    def frame(self) -> None:
+        self.truth_rows.append(self.world.truth().as_json())
+
+
+def _stop_time(loop: ProcedureLoop, name: str) -> float | None:
+    return next((t for t, e, _ in loop.events if e == name), None)
+
+
+def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int) -> dict:
+    """One cannulation from the three clicks to the hold (or a safe stop), then retract."""
+    rec = TrialRecorder(world, loop)
+    damage_before = len(world.truth().damage)
+    loop.events.clear()
+    loop.records.clear()
+    loop.set_goal(goal_px)
+    loop.set_rcm()
+    loop.request("start")
+    t_start = world.clock.now()
+    wall0 = time.perf_counter()
+
+    def advance(dt):
+        world.step(dt)
+        rec.tick()
+
+    done = (Phase.HOLD, Phase.ABORTED, Phase.ESTOPPED)
+    loop.run(advance, world.clock.now, lambda lp: (rec.frame(), lp.state.phase in done)[1], TRIAL_LIMIT_S)
+    loop.run(advance, world.clock.now, lambda lp: False, 0.3)  # let the stop settle: the overshoot is measured at rest
+    wall = time.perf_counter() - wall0
+    g = world.truth()
+    final_kin = world.tip_pose.translation.copy()
+    st = loop.state
+    contact_stop = _stop_time(loop, "contact")
+    insert_kin = next((np.array(r["tip_m"]) for r in loop.records if r["phase"] == "insert"), None)
+    xy_um = None if rec.contact_px is None else float(
+        np.linalg.norm(rec.contact_px - np.asarray(goal_px)) / g.px_per_mm * 1e3)
+    d_punct = None if rec.puncture_kin is None or st.phase is not Phase.HOLD else (final_kin - rec.puncture_kin) * 1e6
+    result = {
+        "trial": index,
+        "eye_seed": world.scenario.seed,
+        "mpc": loop.params.mpc,
+        "outcome": st.phase.value,
+        "message": st.message,
+        "goal_px": [float(goal_px[0]), float(goal_px[1])],
+        "xy_error_um": xy_um,
+        "rcm_error_max_um": rec.rcm_max * 1e6,
+        "duration_s": (_stop_time(loop, "hold") or world.clock.now()) - t_start,
+        "contact_overshoot_um": None if rec.contact_kin is None or insert_kin is None else float(
+            np.linalg.norm(insert_kin - rec.contact_kin) * 1e6),
+        "contact_delay_s": None if rec.contact_t is None or contact_stop is None else contact_stop - rec.contact_t,
+        "contact_detected_early": bool(contact_stop is not None and (rec.contact_t is None or contact_stop < rec.contact_t)),
+        "puncture_overshoot_um": None if d_punct is None else [float(x) for x in d_punct],
+        "in_lumen": g.phase == "lumen",
+        "double_puncture": g.double_punctured,
+        "damage": list(g.damage[damage_before:]),
+        "wall_s": wall,
+        "sim_s": world.clock.now() - t_start,
+        "events": [[round(t - t_start, 4), e, m] for t, e, m in loop.events],
+    }
+    result["success"] = bool(st.phase is Phase.HOLD and g.phase == "lumen" and not g.double_punctured
+                             and not result["damage"] and xy_um is not None and xy_um <= SUCCESS_XY_UM)
+    result["telemetry"] = loop.records[:]
+    result["truth"] = rec.truth_rows
+    # Withdraw for the next site (back to back, as in the paper).
+    if st.phase is Phase.ESTOPPED:
+        loop.request("reset")
+    loop.request("retract")
+    loop.run(advance, world.clock.now, lambda lp: lp.state.phase is Phase.IDLE, 10.0)
+    if loop.state.phase is not Phase.IDLE:
+        loop.request("reset")
+        loop.run(advance, world.clock.now, lambda lp: True, 0.1)
+    return result
+
+
+def run_eye(scenario: Scenario, eye: int, per_eye: int, mpc_from: int, detectors: Callable = real_detectors,
+            params: ProcedureParams | None = None, progress: Callable[[dict], None] | None = None) -> list[dict]:
+    """``per_eye`` trials back to back on eye number ``eye``; trials ``>= mpc_from`` (campaign-wide index) use MPC."""
+    world = SimWorld(scenario.with_seed(scenario.seed + eye))
+    base = params or ProcedureParams()
+    tip, contact, puncture = detectors(world)
+    loop = ProcedureLoop(world.robot, world.camera, tip, contact, puncture, dataclasses.replace(base, mpc=True),
+                         kin=world.kin)
+    rng = np.random.default_rng([scenario.seed, eye, 0xC1])
+    world.step(0.1)
+    results = []
+    for k in range(per_eye):
+        index = eye * per_eye + k
+        mpc = index >= mpc_from
+        loop.params = base if mpc else dataclasses.replace(base, **NO_MPC_PARAMS)
+        target, goal = simulated_click(world, rng)
+        operator_preposition(world, target, rng, (0.4e-3, 1.0e-3) if mpc else (0.15e-3, 0.4e-3))
+        r = run_trial(world, loop, goal, index)
+        results.append(r)
+        if progress:
+            progress(r)
+    return results
+
+
+def _stats(values) -> dict | None:
+    v = [float(x) for x in values if x is not None]
+    return None if not v else {"mean": float(np.mean(v)), "median": float(np.median(v)), "max": float(np.max(v)), "n": len(v)}
+
+
+def summarize(trials: list[dict], wall_s: float) -> dict:
+    """The DESIGN.md ``summary.json`` keys (um, s), all from ground truth."""
+    dz = [None if t["puncture_overshoot_um"] is None else abs(t["puncture_overshoot_um"][2]) for t in trials]
+    mpc = [t for t in trials if t["mpc"]]
+    no_mpc = [t for t in trials if not t["mpc"]]
+    sim_s = sum(t["sim_s"] for t in trials)
+    return {
+        "n_trials": len(trials),
+        "n_success": sum(t["success"] for t in trials),
+        "double_punctures": sum(t["double_puncture"] for t in trials),
+        "aborted": sum(t["outcome"] != "hold" for t in trials),
+        "damage": sum(bool(t["damage"]) for t in trials),
+        "xy_error_um": _stats(t["xy_error_um"] for t in trials),
+        "rcm_error_um": _stats(t["rcm_error_max_um"] for t in trials),
+        "duration_s": _stats(t["duration_s"] for t in trials),
+        "duration_mpc_s": _stats(t["duration_s"] for t in mpc),
+        "duration_no_mpc_s": _stats(t["duration_s"] for t in no_mpc),
+        "contact_overshoot_um": _stats(t["contact_overshoot_um"] for t in trials),
+        "contact_delay_s": _stats(t["contact_delay_s"] for t in trials),
+        "contact_detected_early": sum(t["contact_detected_early"] for t in trials),
+        "puncture_overshoot_dz_um": _stats(dz),
+        "realtime_factor": sim_s / wall_s if wall_s > 0 else None,
+        "wall_s": wall_s,
+    }
+
+
+def write_campaign(trials: list[dict], summary: dict, out: Path) -> None:
+    """``summary.json``, ``trials.jsonl`` (one line per trial) and per-trial telemetry under ``recordings/``."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "recordings").mkdir(exist_ok=True)
+    with open(out / "trials.jsonl", "w") as f:
+        for t in trials:
+            f.write(json.dumps({k: v for k, v in t.items() if k not in ("telemetry", "truth")}) + "\n")
+            rec = {"trial": t["trial"], "telemetry": t["telemetry"], "truth": t["truth"]}
+            (out / "recordings" / f"trial_{t['trial']:02d}.json").write_text(json.dumps(rec))
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+
+
+def _eye_job(args):
+    scenario, eye, per_eye, mpc_from, threads = args
+    import torch
+
+    torch.set_num_threads(threads)
+    return run_eye(scenario, eye, per_eye, mpc_from, progress=_print_trial)
+
+
+def _print_trial(r: dict) -> None:
+    xy = "-" if r["xy_error_um"] is None else f"{r['xy_error_um']:.1f}"
+    print(f"trial {r['trial'] + 1:2d} eye {r['eye_seed']} {'MPC' if r['mpc'] else 'no-MPC'}: {r['outcome']}"
+          f"{' (' + r['message'] + ')' if r['outcome'] != 'hold' else ''}, xy {xy} um, "
+          f"RCM max {r['rcm_error_max_um']:.1f} um, {r['duration_s']:.1f} s, "
+          f"{r['sim_s'] / max(r['wall_s'], 1e-9):.2f}x real time", flush=True)
+
+
+def run_campaign(scenario: Scenario, eyes: int, per_eye: int, mpc: str, jobs: int, out: Path) -> dict:
+    """``mpc``: ``paper`` (first half without MPC), ``all`` or ``none``."""
+    n = eyes * per_eye
+    mpc_from = {"paper": n // 2, "all": 0, "none": n}[mpc]
+    wall0 = time.perf_counter()
+    jobs_args = [(scenario, e, per_eye, mpc_from, max(1, 2 // max(jobs, 1))) for e in range(eyes)]
+    if jobs > 1:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(jobs) as pool:
+            per = pool.map(_eye_job, jobs_args)
+    else:
+        per = [run_eye(scenario, e, per_eye, mpc_from, progress=_print_trial) for e in range(eyes)]
+    trials = sorted((t for eye in per for t in eye), key=lambda t: t["trial"])
+    summary = summarize(trials, time.perf_counter() - wall0)
+    write_campaign(trials, summary, out)
+    return summary

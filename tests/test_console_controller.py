@@ -1,0 +1,66 @@
+"""The console's controller thread driven without a browser (oracle perception: the loop, not the networks)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from app.controller import Controller
+from rvc.config import load_scenario
+from rvc.procedure.navigation import Phase
+from rvc.sim.oracles import OracleContactDetector, OraclePunctureDetector, OracleTipDetector
+from rvc.trials.campaign import simulated_click
+
+
+def oracles(world):
+    return OracleTipDetector(world), OracleContactDetector(world), OraclePunctureDetector(world)
+
+
+def wait_for(ctrl: Controller, cond, timeout_s: float, what: str):
+    end = time.perf_counter() + timeout_s
+    while time.perf_counter() < end:
+        s = ctrl.wait_snapshot(ctrl.snapshot().seq, timeout=0.5)
+        if cond(s):
+            return s
+    raise AssertionError(f"timed out waiting for {what}; phase {ctrl.snapshot().phase}, {ctrl.snapshot().message}")
+
+
+@pytest.mark.slow
+def test_controller_three_clicks_estop_and_reset():
+    ctrl = Controller(load_scenario(None), detectors=oracles)
+    ctrl.start()
+    try:
+        s = wait_for(ctrl, lambda s: s.record is not None and s.seq > 3, 60, "frames")
+        assert s.image.shape == (480, 640, 3) and s.rtf > 0 and s.phase is Phase.IDLE
+
+        with pytest.raises(ValueError, match="outside"):
+            ctrl.set_goal(700.0, 10.0)
+        assert ctrl.snapshot().goal_px is None
+
+        _, goal = ctrl.call(lambda lp: simulated_click(ctrl.world, np.random.default_rng(3)))
+        ctrl.set_goal(*goal)
+        rcm = ctrl.set_rcm()
+        s = wait_for(ctrl, lambda s: s.phase is Phase.READY, 10, "ready")
+        assert s.goal_px == pytest.approx(tuple(goal)) and s.rcm_m == pytest.approx(rcm)
+
+        ctrl.request("start")
+        wait_for(ctrl, lambda s: s.phase is Phase.ALIGN and s.plan_p is not None, 30, "the servo to move")
+        with pytest.raises(ValueError, match="before Start"):
+            ctrl.set_goal(320.0, 240.0)
+
+        ctrl.estop()
+        s = wait_for(ctrl, lambda s: s.phase is Phase.ESTOPPED, 10, "the E-stop")
+        q0 = ctrl.world.robot.q_true.copy()
+        time.sleep(0.3)
+        assert ctrl.world.robot.q_true == pytest.approx(q0, abs=1e-9)
+        assert s.elapsed_s is None and s.plan_p is None
+
+        ctrl.request("reset")
+        s = wait_for(ctrl, lambda s: s.phase is Phase.IDLE, 10, "the reset")
+        assert s.goal_px is None and s.error is None
+    finally:
+        ctrl.close()
+    with pytest.raises(RuntimeError, match="not running"):
+        ctrl.set_rcm()

@@ -1,0 +1,171 @@
+"""Every transition of the navigation step function (paper, Navigation Logic)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from rvc.procedure import navigation as nav
+from rvc.procedure.navigation import Command, NavState, Observation, Phase, ProcedureParams
+from rvc.types import TipEstimate
+
+P = ProcedureParams(mpc=False)
+AXIS = np.array([np.cos(np.radians(25)), 0.0, -np.sin(np.radians(25))])
+
+
+def obs(t, px=(320.0, 240.0), xyz=(0.0, 0.0, 1e-3), conf=1.0, **kw):
+    tip = None if px is None else TipEstimate(px[0], px[1], conf, t)
+    return Observation(t=t, tip_xyz=np.array(xyz, float), tip_axis=AXIS, tip=tip, **kw)
+
+
+def ready(goal=(320.0, 240.0)) -> NavState:
+    s = nav.set_goal(NavState(), goal)
+    assert s.phase is Phase.IDLE
+    s = nav.set_rcm(s, [0.0, 0.0, 0.02])
+    assert s.phase is Phase.READY
+    return s
+
+
+def run(state, observations, params=P):
+    cmds = []
+    for o in observations:
+        state, c = nav.step(state, o, params)
+        cmds.append(c)
+    return state, cmds
+
+
+def started(goal=(320.0, 240.0)):
+    s, c = nav.step(ready(goal), obs(0.0, request="start"), P)
+    assert s.phase is Phase.ALIGN and s.event == "start"
+    return s
+
+
+def lowering():
+    s, cmds = run(started(), [obs(0.1 * k) for k in range(1, 3)])  # the Start frame is the first of 3
+    assert s.phase is Phase.LOWER and cmds[-1].start_contact and cmds[-1].motion == "move"
+    return s, cmds[-1]
+
+
+def test_start_needs_goal_and_rcm_and_only_once():
+    s, c = nav.step(nav.set_goal(NavState(), (10, 10)), obs(0.0, request="start"), P)
+    assert s.phase is Phase.IDLE and "start refused" in s.message and c.motion == "none"
+    s, c = nav.step(started(), obs(0.1, request="start"), P)
+    assert s.phase is Phase.ALIGN and "already running" in s.message
+    with pytest.raises(ValueError, match="before Start"):
+        nav.set_goal(s, (1, 1))
+    with pytest.raises(ValueError, match="before Start"):
+        nav.set_rcm(s, (0, 0, 0))
+    with pytest.raises(ValueError, match="unknown operator request"):
+        nav.step(s, obs(0.2, request="fly"), P)
+    with pytest.raises(ValueError, match="finite"):
+        nav.set_goal(NavState(), (float("nan"), 1))
+
+
+def test_align_averages_at_rest_then_servos_toward_the_goal():
+    s = started(goal=(330.0, 240.0))
+    s, cmds = run(s, [obs(0.1 * k) for k in range(1, 3)])
+    assert [c.motion for c in cmds] == ["none", "move"]
+    dp = cmds[-1].waypoint[:2]
+    assert dp[0] > 0 and abs(dp[1]) < 1e-12  # identity prior: +u is +x
+    assert cmds[-1].speed_m_s == P.align_speed_m_s
+    s, c = nav.step(s, obs(0.4, motion_done=False), P)  # moving: no new decision (no MPC)
+    assert c.motion == "none" and s.phase is Phase.ALIGN
+
+
+def test_mpc_retargets_every_frame_while_moving():
+    params = dataclasses.replace(P, mpc=True)
+    s, c = nav.step(nav.step(ready((400.0, 240.0)), obs(0.0, request="start"), params)[0],
+                    obs(0.1, motion_done=False), params)
+    assert c.motion == "move"
+
+
+def test_aligned_lowers_in_eta_steps_and_realigns_on_drift():
+    s, c = lowering()
+    assert c.waypoint[2] == pytest.approx(1e-3 - P.eta_m)
+    s, cmds = run(s, [obs(0.4 + 0.1 * k, xyz=(0, 0, 0.96e-3)) for k in range(3)])
+    assert s.phase is Phase.LOWER and cmds[-1].waypoint[2] == pytest.approx(0.92e-3)
+    s, cmds = run(s, [obs(0.8 + 0.1 * k, px=(323.0, 240.0), xyz=(0, 0, 0.92e-3)) for k in range(3)])
+    assert s.phase is Phase.ALIGN and s.event == "drift" and cmds[-1].motion == "move"
+    assert cmds[-1].waypoint[0] < 0  # back toward the goal
+    s, cmds = run(s, [obs(1.2 + 0.1 * k, xyz=(0, 0, 0.92e-3)) for k in range(3)])
+    assert s.phase is Phase.LOWER and s.event == "realigned" and not cmds[-1].start_contact
+
+
+def test_contact_stops_then_inserts_along_the_needle_axis():
+    s, _ = lowering()
+    s, c = nav.step(s, obs(0.5, contact=True, motion_done=False, xyz=(0, 0, 0.98e-3)), P)
+    assert s.phase is Phase.CONTACT and c.motion == "stop"
+    s, c = nav.step(s, obs(0.55), P)
+    assert s.phase is Phase.CONTACT and c.motion == "none"  # settling
+    s, c = nav.step(s, obs(0.7), P)
+    assert s.phase is Phase.INSERT and c.start_puncture and c.speed_m_s == P.insert_speed_m_s
+    np.testing.assert_allclose(c.waypoint - [0, 0, 0.98e-3], P.max_insertion_m * AXIS)
+    s, c = nav.step(s, obs(0.8, motion_done=False), P)
+    assert s.phase is Phase.INSERT and c.motion == "none"
+    s, c = nav.step(s, obs(0.9, puncture=True, motion_done=False), P)
+    assert s.phase is Phase.PUNCTURE and c.motion == "stop"
+    s, c = nav.step(s, obs(0.95), P)
+    assert s.phase is Phase.HOLD and c.motion == "stop"
+    s, c = nav.step(s, obs(1.0, request="retract"), P)
+    assert s.phase is Phase.RETRACT and c.motion == "move"
+    np.testing.assert_allclose(c.waypoint - [0, 0, 1e-3], -P.retract_m * AXIS)
+    s, c = nav.step(s, obs(1.5), P)
+    assert s.phase is Phase.IDLE and s.goal_px is None and s.rcm_m is not None
+
+
+def test_insertion_cap_without_puncture_aborts():
+    s, _ = lowering()
+    s, _ = run(s, [obs(0.5, contact=True), obs(0.7)])
+    assert s.phase is Phase.INSERT
+    s, c = nav.step(s, obs(1.5, motion_done=True), P)
+    assert s.phase is Phase.ABORTED and "insertion cap" in s.message and c.motion == "stop"
+
+
+def test_lowering_cap_aborts():
+    s, _ = lowering()
+    s, c = nav.step(s, obs(0.5, xyz=(0, 0, 1e-3 - P.max_lowering_m - 1e-5), motion_done=False), P)
+    assert s.phase is Phase.ABORTED and "no contact" in s.message
+
+
+def test_tip_lost_holds_then_aborts():
+    s = started()
+    s, c = nav.step(s, obs(0.1, px=None), P)
+    assert s.phase is Phase.ALIGN and c.motion == "stop"
+    s, c = nav.step(s, obs(0.2, conf=0.1), P)  # low confidence counts as unseen
+    assert s.phase is Phase.ALIGN and c.motion == "stop"
+    s, c = nav.step(s, obs(0.7, px=None), P)
+    assert s.phase is Phase.ABORTED and "tip lost" in s.message
+
+
+def test_stop_estop_reset_and_time_limit():
+    for make in (started, lambda: lowering()[0]):
+        s, c = nav.step(make(), obs(5.0, request="stop"), P)
+        assert s.phase is Phase.ABORTED and "operator" in s.message and c.motion == "stop"
+    for s0 in (NavState(), ready(), started(), lowering()[0]):
+        s, c = nav.step(s0, obs(5.0, request="estop"), P)
+        assert s.phase is Phase.ESTOPPED and c.motion == "stop"
+    s, c = nav.step(started(), obs(0.1, request="reset"), P)
+    assert s.phase is Phase.ALIGN and "reset refused" in s.message
+    s, c = nav.step(nav.step(started(), obs(0.1, request="estop"), P)[0], obs(0.2, request="reset"), P)
+    assert s.phase is Phase.IDLE and s.goal_px is None
+    s, c = nav.step(started(), obs(P.time_limit_s + 1), P)
+    assert s.phase is Phase.ABORTED and "time limit" in s.message
+
+
+def test_parameters_are_validated():
+    with pytest.raises(ValueError, match="eta_m"):
+        ProcedureParams(eta_m=0)
+    with pytest.raises(ValueError, match="gamma"):
+        ProcedureParams(gamma=1.5)
+    assert Command().motion == "none"
+
+
+def test_mpc_lowering_queues_the_next_step_before_the_last_ends():
+    params = dataclasses.replace(P, mpc=True)
+    s, _ = run(nav.step(ready(), obs(0.0, request="start"), params)[0], [obs(0.1), obs(0.2)], params)
+    assert s.phase is Phase.LOWER
+    z_wp = s.waypoint[2]
+    s, cmds = run(s, [obs(t, xyz=(0, 0, z_wp + 30e-6), motion_done=False) for t in (0.3, 0.33, 0.36)], params)
+    assert [c.motion for c in cmds] == ["none"] * 3  # more than eta/2 still to go
+    s, c = nav.step(s, obs(0.4, xyz=(0, 0, z_wp + 10e-6), motion_done=False), params)
+    assert c.motion == "move" and c.waypoint[2] == pytest.approx(z_wp - params.eta_m)

@@ -1,0 +1,34 @@
+"""Whole cannulations in simulation with ORACLE detectors (simulator truth in place of the
+networks, for tests only): the control stack from the three clicks to the hold."""
+
+import numpy as np
+import pytest
+
+from rvc.config import load_scenario
+from rvc.sim.oracles import OracleContactDetector, OraclePunctureDetector, OracleTipDetector
+from rvc.trials.campaign import run_eye, summarize
+
+
+def oracle_detectors(world):
+    return OracleTipDetector(world, noise_px=0.3, seed=world.scenario.seed), OracleContactDetector(world), \
+        OraclePunctureDetector(world)
+
+
+@pytest.mark.slow
+def test_back_to_back_procedures_end_in_hold_with_the_tip_in_the_lumen():
+    # trial 0 without MPC, trial 1 with MPC, same eye back to back (paper protocol)
+    trials = run_eye(load_scenario(), eye=0, per_eye=2, mpc_from=1, detectors=oracle_detectors)
+    assert [t["mpc"] for t in trials] == [False, True]
+    for t in trials:
+        assert t["outcome"] == "hold", t["message"]
+        assert t["in_lumen"] and not t["double_puncture"] and not t["damage"]
+        assert t["success"]
+        assert t["xy_error_um"] < 16.0
+        assert t["rcm_error_max_um"] < 5.0
+        assert abs(t["puncture_overshoot_um"][2]) < 26.0
+    s = summarize(trials, wall_s=1.0)
+    assert s["n_success"] == 2 and s["double_punctures"] == 0
+    # same seed, same result
+    again = run_eye(load_scenario(), eye=0, per_eye=1, mpc_from=1, detectors=oracle_detectors)
+    assert again[0]["xy_error_um"] == pytest.approx(trials[0]["xy_error_um"], abs=1e-9)
+    assert np.allclose(again[0]["telemetry"][-1]["q"], trials[0]["telemetry"][-1]["q"])

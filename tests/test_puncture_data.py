@@ -1,0 +1,145 @@
+"""Puncture data, training and run-time detector (paper: "Cannulation and Detecting Vein
+Puncture"): event truth and label placement, one training step, the detector's 7 Hz
+schedule and hidden state, bad inputs and bad weight files."""
+
+import numpy as np
+import pytest
+import torch
+
+from rvc.config import load_scenario
+from rvc.perception.puncture_detector import PunctureDetector
+from rvc.perception.puncture_eval import first_trigger
+from rvc.perception.puncture_net import CROP, HORIZON, NETWORK_HZ, PunctureNet, crop_around
+from rvc.perception.puncture_train import PunctureEvent, load_puncture_set, sample_clip, train_puncture
+from rvc.perception.weights import WeightsError, save_weights
+from rvc.sim.sequences import puncture_sequence, write_puncture_set
+from rvc.types import Frame
+
+
+@pytest.fixture(scope="module")
+def seq():
+    return puncture_sequence(load_scenario(), 0, speed=0.3e-3, randomise=False, post_s=(0.15, 0.15))
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("w") / "puncture.pt"
+    save_weights(PunctureNet(), path)
+    return path
+
+
+def _event(n=40, tp=0.7):
+    rng = np.random.default_rng(0)
+    return PunctureEvent(rng.integers(0, 255, (n, CROP, CROP, 3), dtype=np.uint8), np.arange(n) / 30.0, tp)
+
+
+@pytest.mark.slow
+def test_puncture_sequence_ends_past_the_true_puncture(seq):
+    t = seq.times
+    assert np.all(np.diff(t) > 0) and 0 < seq.insert_index < len(t)
+    assert not seq.punctured[:seq.insert_index].any()  # lowering never punctures
+    first = int(np.argmax(seq.punctured))
+    assert seq.punctured[first:].all() and t[first - 1] < seq.puncture_time <= t[first]
+    assert t[-1] >= seq.puncture_time + 0.15 - 1 / 30
+    assert np.isclose(np.linalg.norm(seq.direction), 1) and seq.direction[2] < 0  # into the eye
+    assert seq.kinematic_z_m[-1] < seq.kinematic_z_m[seq.insert_index]
+
+
+def test_labels_start_one_network_period_after_the_puncture():
+    ev = _event()
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        idx, y = sample_clip(ev, rng)
+        assert idx.shape == y.shape == (HORIZON,) and np.all(np.diff(idx) >= 0)
+        steps = np.diff(ev.t[idx])[idx[:-1] > 0]  # ticks before the first frame repeat it
+        assert np.all(np.abs(steps - 1 / NETWORK_HZ) < 1 / 30 + 1e-9)  # 30 Hz -> 7 Hz
+        t = ev.t[idx]
+        assert np.array_equal(y, (t >= ev.puncture_time + 1 / NETWORK_HZ - 1e-9).astype(np.float32))
+        if y.any():  # the first positive step is 1-2 network steps after the first step showing the puncture
+            shows = int(np.argmax(t >= ev.puncture_time))
+            assert 1 <= int(np.argmax(y)) - shows <= 2
+
+
+@pytest.mark.slow
+def test_written_event_loads(tmp_path):
+    write_puncture_set(load_scenario(), tmp_path, 1, range(10_000, 10_010), log=lambda m: None)
+    (ev,) = load_puncture_set(tmp_path)
+    assert ev.crops.shape[1:] == (CROP, CROP, 3) and ev.crops.dtype == np.uint8 and len(ev.crops) == len(ev.t)
+    assert ev.t[0] < ev.puncture_time < ev.t[-1]
+
+
+@pytest.mark.slow
+def test_one_tiny_training_step_is_finite_and_saves(tmp_path):
+    ev = _event()
+    np.savez(tmp_path / "event_0000.npz", crops=ev.crops, t=ev.t, puncture_time=ev.puncture_time)
+    out = tmp_path / "p.pt"
+    facts = train_puncture(tmp_path, out, steps=1, batch=1, log=lambda m: None)
+    assert np.isfinite(facts["final_loss"]) and facts["events"] == 1
+    PunctureDetector(out)  # the checkpoint loads
+
+
+def test_detector_steps_at_7hz_and_reset_forgets(weights):
+    det = PunctureDetector(weights)
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 255, (480, 640, 3), dtype=np.uint8) for _ in range(2)]
+    t = np.arange(31) / 30.0
+    readings = [det.update(Frame(images[k % 2], tk), (320, 240)) for k, tk in enumerate(t)]
+    stepped = [k for k, r in enumerate(readings) if r.stepped]
+    grid = np.searchsorted(t, np.arange(len(stepped)) / NETWORK_HZ - 1e-6)  # the training clips' rule
+    assert stepped == list(grid) and len(stepped) == 8  # 0, 5, 9, 13, 18, 22, 26, 30: 7 Hz from 30 Hz
+    assert readings[1].probability == readings[0].probability  # held between steps
+    first = readings[0].probability
+    assert det.update(Frame(images[0], 1.2), (320, 240)).probability != pytest.approx(first, abs=1e-7)  # state carried
+    det.reset()
+    assert det.update(Frame(images[0], 2.0), (320, 240)).probability == pytest.approx(first, abs=1e-6)
+
+
+def test_detector_latches_after_consecutive_steps(weights):
+    det = PunctureDetector(weights, threshold=1e-6, consecutive=2)  # every step is above this threshold
+    img = np.zeros((480, 640, 3), np.uint8)
+    r0 = det.update(Frame(img, 0.0), (5, 5))
+    r1 = det.update(Frame(img, 0.2), (635, 475))  # crops at the corners stay inside the image
+    assert not r0.punctured and r1.punctured and det.update(Frame(img, 0.25), (5, 5)).punctured
+    assert first_trigger(np.array([0.9, 0.2, 0.6, 0.7]), 0.5, 2) == 3
+    assert first_trigger(np.array([0.9, 0.2]), 0.5, 2) is None
+
+
+def test_bad_inputs_are_named(weights):
+    det = PunctureDetector(weights)
+    with pytest.raises(ValueError, match="uint8"):
+        det.update(Frame(np.zeros((480, 640), np.uint8), 0.0), (1, 1))
+    with pytest.raises(ValueError, match="smaller than"):
+        det.update(Frame(np.zeros((100, 100, 3), np.uint8), 0.0), (1, 1))
+    det.reset()
+    det.update(Frame(np.zeros((480, 640, 3), np.uint8), 1.0), (1, 1))
+    with pytest.raises(ValueError, match="not after"):
+        det.update(Frame(np.zeros((480, 640, 3), np.uint8), 1.0), (1, 1))
+    with pytest.raises(ValueError, match="tip pixel"):
+        det.update(Frame(np.zeros((480, 640, 3), np.uint8), 2.0), (np.nan, 1))
+    with pytest.raises(ValueError, match="threshold"):
+        PunctureDetector(weights, threshold=1.5)
+    assert crop_around(np.zeros((480, 640, 3), np.uint8), (700, -50)).shape == (CROP, CROP, 3)
+
+
+def test_missing_or_corrupt_weights_are_clear_errors(tmp_path):
+    with pytest.raises(WeightsError, match="not found"):
+        PunctureDetector(tmp_path / "missing.pt")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"\x00 not a weights file")
+    with pytest.raises(WeightsError, match="corrupt"):
+        PunctureDetector(bad)
+    torch.save({"w": torch.zeros(2)}, bad)
+    with pytest.raises(WeightsError, match="does not fit"):
+        PunctureDetector(bad)
+
+
+def test_encoder_gradients_through_the_last_steps_only_keep_the_logits():
+    torch.manual_seed(0)
+    net = PunctureNet().eval()
+    clips = torch.rand(1, 3, 3, CROP, CROP, requires_grad=True)
+    logits, recon = net(clips, reconstruct=True, grad_steps=1)
+    with torch.no_grad():
+        assert torch.allclose(logits, net(clips), atol=1e-5) and recon.shape == (1, 1, 3, CROP, CROP)
+    logits.sum().backward()
+    assert clips.grad[0, :2].abs().sum() == 0 and clips.grad[0, 2].abs().sum() > 0
