@@ -423,8 +423,8 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--port", type=int, default=8080)
     o.add_argument("--allow-remote", action="store_true", help="allow a --host reachable from other machines "
                                                                  "(taking control then needs the operator passcode)")
-    o.add_argument("--passcode", default=None, help="operator passcode for --allow-remote (default: a random one, "
-                                                    "printed)")
+    o.add_argument("--passcode", default=None, help="operator passcode to take control (with --allow-remote it is "
+                                                    "required: default a random one, printed)")
     o.set_defaults(func=_console)
 
     b = sub.add_parser("bench", help="time the hot paths")

@@ -127,3 +127,8 @@ def test_overlay_draws_on_a_copy():
     assert out.shape == image.shape and out.any() and not image.any()
     assert tuple(out[250, 400]) == (0, 255, 255)  # the goal cross
     assert path_pixels({"tip_px": None, "tip_m": None}, plan) is None
+
+
+def test_empty_passcode_is_refused(capsys):
+    assert main(["console", "--passcode", " "]) == 2
+    assert "--passcode must not be empty" in capsys.readouterr().err

@@ -131,7 +131,7 @@ def test_tip_lost_holds_then_aborts():
     s = started()
     s, c = nav.step(s, obs(0.1, px=None), P)
     assert s.phase is Phase.ALIGN and c.motion == "stop"
-    s, c = nav.step(s, obs(0.2, conf=0.1), P)  # low confidence counts as unseen
+    s, c = nav.step(s, obs(0.2, conf=0.01), P)  # low confidence counts as unseen
     assert s.phase is Phase.ALIGN and c.motion == "stop"
     s, c = nav.step(s, obs(0.7, px=None), P)
     assert s.phase is Phase.ABORTED and "tip lost" in s.message

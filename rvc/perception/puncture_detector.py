@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from rvc.perception.puncture_net import NETWORK_HZ, PunctureNet, crop_around
+from rvc.perception.tip_net import for_inference
 from rvc.perception.weights import load_weights
 from rvc.types import Frame
 
@@ -39,6 +40,7 @@ class PunctureDetector:
         if consecutive < 1:
             raise ValueError(f"consecutive must be >= 1, got {consecutive!r}")
         self.net = load_weights(PunctureNet(), weights or DEFAULT_WEIGHTS)
+        self.net.encoder = for_inference(self.net.encoder)  # BatchNorm folded, channels_last: same outputs, faster
         self.threshold, self.consecutive = threshold, consecutive
         self.reset()
 

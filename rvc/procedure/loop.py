@@ -156,17 +156,22 @@ class ProcedureLoop:
             return True
         return bool(np.linalg.norm(self.kin.tip_pose(q).translation - self.plan.p[-1]) < DONE_TOL_M)
 
-    def _plan_to(self, waypoint: np.ndarray, duration_s: float, t_now: float) -> None:
+    def _plan_to(self, waypoint: np.ndarray | None, duration_s: float, t_now: float) -> None:
+        """Plan from the measured state to ``waypoint`` (paper eq. opt_ctrl); ``None`` re-plans
+        toward the current plan's goal over its remaining time (MPC)."""
         js = self._history[-1]
         pose = self.kin.tip_pose(js.q)
         V0 = self.kin.body_jacobian(js.q) @ self._qd_sent
-        R_goal = rcm_goal_rotation(self.kin, js.q, waypoint, self.state.rcm_m)
         t0 = time.perf_counter()
-        plan = self.optimizer.solve(pose.translation, pose.rotation, V0, waypoint, R_goal, self.state.rcm_m,
-                                    max(duration_s, MIN_MOVE_S))
+        if waypoint is None:
+            plan = self.optimizer.replan(pose.translation, pose.rotation, V0, elapsed_s=t_now - self.plan_started)
+        else:
+            R_goal = rcm_goal_rotation(self.kin, js.q, waypoint, self.state.rcm_m)
+            plan = self.optimizer.solve(pose.translation, pose.rotation, V0, waypoint, R_goal, self.state.rcm_m,
+                                        max(duration_s, MIN_MOVE_S))
+            if not plan.success:
+                raise RuntimeError(f"the RCM trajectory optimiser did not converge ({plan.status})")
         self._solve_ms = (time.perf_counter() - t0) * 1e3
-        if not plan.success:
-            raise RuntimeError("the RCM trajectory optimiser did not converge")
         self.plan, self.plan_started = plan, t_now
 
     def frame_cycle(self) -> dict | None:
@@ -229,10 +234,8 @@ class ProcedureLoop:
             self._plan_to(cmd.waypoint, float(np.linalg.norm(cmd.waypoint - here)) / cmd.speed_m_s, t_now)
         elif self.params.mpc and self.plan is not None and self.state.phase in nav.ACTIVE:
             here = self.kin.tip_pose(self._history[-1].q).translation
-            goal = self.plan.p[-1]
-            left = self.plan.t[-1] - (t_now - self.plan_started)
-            if np.linalg.norm(goal - here) > DONE_TOL_M:  # MPC: re-plan from the measured state
-                self._plan_to(goal, left, t_now)
+            if np.linalg.norm(self.plan.p[-1] - here) > DONE_TOL_M:  # MPC: re-plan from the measured state
+                self._plan_to(None, 0.0, t_now)
 
     def _record(self, t: float, js, tip) -> dict:
         st = self.state

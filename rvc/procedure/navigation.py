@@ -58,7 +58,8 @@ class ProcedureParams:
     contact_settle_s: float = 0.1  # pause between contact and insertion
     max_lowering_m: float = 3.0e-3  # no contact within this much lowering -> abort
     max_insertion_m: float = 150e-6  # hard cap on insertion past contact (never reaches the far wall)
-    min_tip_confidence: float = 0.3
+    # the tip network's peak mass (models/tip_net.md): low even when accurate on a blurred needle
+    min_tip_confidence: float = 0.05
     tip_lost_s: float = 0.5  # tip unseen this long while servoing -> abort
     time_limit_s: float = 180.0
     retract_m: float = 0.5e-3
@@ -233,7 +234,7 @@ def _align(state: NavState, obs: Observation, params: ProcedureParams):
     px, stop = _servoing_tip(state, obs, params)
     if stop:
         return stop
-    state = dataclasses.replace(state, tip_seen_t=obs.t, servo=observe(state.servo, obs.tip_xyz, px, params.servo))
+    state = dataclasses.replace(state, tip_seen_t=obs.t, message="", servo=observe(state.servo, obs.tip_xyz, px, params.servo))
     goal = np.array(state.goal_px)
     if params.mpc and not obs.motion_done and np.linalg.norm(goal - px) > 3 * params.alpha_px:
         return _servo_move(state, obs, px, params)
@@ -271,7 +272,7 @@ def _lower(state: NavState, obs: Observation, params: ProcedureParams):
     px, stop = _servoing_tip(state, obs, params)
     if stop:
         return stop
-    state = dataclasses.replace(state, tip_seen_t=obs.t)
+    state = dataclasses.replace(state, tip_seen_t=obs.t, message="")
     if params.mpc:
         recent = (state.recent_px + ((float(px[0]), float(px[1])),))[-params.settle_frames:]
         state = dataclasses.replace(state, recent_px=recent)

@@ -41,7 +41,7 @@ def real_detectors(world: SimWorld):
     from rvc.perception.tip_detector import TipDetector
 
     card = json.loads((Path(__file__).resolve().parents[2] / "models" / "contact_ncc.json").read_text())
-    return (TipDetector(), NccContactDetector(card["gamma"], card["template_px"], card["roi_px"]), PunctureDetector())
+    return (TipDetector(reacquire_below=0.05), NccContactDetector(card["gamma"], card["template_px"], card["roi_px"]), PunctureDetector())
 
 
 def simulated_click(world: SimWorld, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

@@ -27,7 +27,8 @@ HOLD_TIMEOUT_S = float(os.environ.get("RVC_E2E_TIMEOUT_S", "900"))  # the sim ma
 FEED_MSG_BYTES = 20_000  # websocket messages this large are feed JPEGs
 SHOTS = Path("out/console_e2e")
 LARGEST_CANVAS = """() => { const r = [...document.querySelectorAll('canvas')].map(c => c.getBoundingClientRect())
-  .sort((a, b) => b.width * b.height - a.width * a.height)[0]; return {x: r.x, y: r.y, width: r.width, height: r.height}; }"""
+  .sort((a, b) => b.width * b.height - a.width * a.height)[0];
+  return {x: r.x, y: r.y, width: r.width, height: r.height}; }"""  # the 3-D canvas (uPlot draws on small ones)
 
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(not Path(CHROMIUM).exists() and shutil.which("chromium") is None,
                                                     reason="Debian chromium missing: apt-get install -y chromium")]
@@ -74,68 +75,143 @@ def _text(page, selector: str) -> str:
     return loc.first.inner_text() if loc.count() else ""
 
 
-def test_three_clicks_to_hold_in_chromium(console):
+@pytest.fixture
+def browser():
     from playwright.sync_api import sync_playwright
 
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+        yield b
+        b.close()
+
+
+def _open(browser, console, feed_times: list | None = None):
+    """A new tab on the console, once its readouts and feed are live; and its viser client."""
+    known = set(console.server.get_clients())
+    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    if feed_times is not None:
+        page.on("websocket", lambda ws: ws.on("framereceived", lambda payload: feed_times.append(time.perf_counter())
+                                               if len(payload) > FEED_MSG_BYTES else None))
+    page.goto(console.url)
+    client = _wait(page, lambda: next((c for k, c in console.server.get_clients().items() if k not in known), None),
+                   60, "the browser to connect")
+    _wait(page, lambda: _text(page, "#rvc-state") != "", 120, "the readouts")
+    page.wait_for_timeout(2000)  # let the camera state settle
+    return page, client
+
+
+def _click_pixel(page, client, pixel) -> None:
+    """Click where this browser shows image pixel ``pixel`` of the feed."""
     from app.geometry import scene_to_screen
-    from app.server import FEED, RCM_LIMIT_UM
+    from app.server import FEED
+
+    cam = client.camera
+    sx, sy = scene_to_screen(FEED.pixel_to_scene(*pixel), cam.position, cam.wxyz, cam.fov, cam.aspect)
+    canvas = page.evaluate(LARGEST_CANVAS)
+    page.mouse.click(canvas["x"] + sx * canvas["width"], canvas["y"] + sy * canvas["height"])
+
+
+def _goal(console):
     from rvc.trials.campaign import simulated_click
+
+    ctrl = console.controller
+    return ctrl.call(lambda lp: simulated_click(ctrl.world, np.random.default_rng(5)))[1]
+
+
+def _start(page, ctrl, press: str = "click") -> None:
+    """Clicks 2 and 3: Set RCM, then Start once it is enabled (``press``: click, or dispatch a DOM click)."""
+    rcm = page.get_by_role("button", name="Set RCM")
+    rcm.click() if press == "click" else rcm.dispatch_event("click")
+    _wait(page, lambda: ctrl.snapshot().rcm_m is not None, 30, "the RCM point")
+    start = page.get_by_role("button", name="Start")
+    _wait(page, start.is_enabled, 30, "Start to be enabled")
+    start.click() if press == "click" else start.dispatch_event("click")
+    _wait(page, lambda: ctrl.snapshot().elapsed_s is not None, 30, "the procedure to start")
+
+
+def test_three_clicks_to_hold_in_chromium(console, browser):
+    from app.server import RCM_LIMIT_UM
 
     SHOTS.mkdir(parents=True, exist_ok=True)
     ctrl = console.controller
     feed_times: list[float] = []
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
-        page = browser.new_page(viewport={"width": 1280, "height": 800})
-        page.on("websocket", lambda ws: ws.on("framereceived", lambda payload: feed_times.append(time.perf_counter())
-                                               if len(payload) > FEED_MSG_BYTES else None))
-        page.goto(console.url)
-        client = _wait(page, lambda: next(iter(console.server.get_clients().values()), None), 60, "the browser")
-        _wait(page, lambda: _text(page, "#rvc-state") == "idle", 120, "the readouts")
-        _wait(page, lambda: len(feed_times) > 10, 120, "the feed")
-        page.wait_for_timeout(2000)  # let the camera state settle
+    page, client = _open(browser, console, feed_times)
+    _wait(page, lambda: len(feed_times) > 10, 120, "the feed")
 
-        # Click 1: a vein point near the needle, from the world's truth, clicked where the browser shows it.
-        _, goal = ctrl.call(lambda lp: simulated_click(ctrl.world, np.random.default_rng(5)))
-        cam = client.camera
-        sx, sy = scene_to_screen(FEED.pixel_to_scene(*goal), cam.position, cam.wxyz, cam.fov, cam.aspect)
-        canvas = page.evaluate(LARGEST_CANVAS)
-        t_click = time.perf_counter()
-        page.mouse.click(canvas["x"] + sx * canvas["width"], canvas["y"] + sy * canvas["height"])
-        _wait(page, lambda: _text(page, "#rvc-goal") != "-", 10, "the goal readout", step_ms=5)
-        click_ms = (time.perf_counter() - t_click) * 1e3
-        set_goal = ctrl.snapshot().goal_px
-        assert set_goal is not None and np.hypot(*(np.asarray(set_goal) - goal)) < 2.5, (set_goal, goal)
-        page.screenshot(path=str(SHOTS / "1_goal.png"), timeout=120_000)
+    # Click 1: a vein point near the needle, from the world's truth, clicked where the browser shows it.
+    goal = _goal(console)
+    t_click = time.perf_counter()
+    _click_pixel(page, client, goal)
+    _wait(page, lambda: _text(page, "#rvc-goal") != "-", 10, "the goal readout", step_ms=5)
+    click_ms = (time.perf_counter() - t_click) * 1e3
+    set_goal = ctrl.snapshot().goal_px
+    assert set_goal is not None and np.hypot(*(np.asarray(set_goal) - goal)) < 2.5, (set_goal, goal)
+    page.screenshot(path=str(SHOTS / "1_goal.png"), timeout=120_000)
 
-        # Click 2 and 3.
-        page.get_by_role("button", name="Set RCM").click()
-        _wait(page, lambda: ctrl.snapshot().rcm_m is not None, 30, "the RCM point")
-        start = page.get_by_role("button", name="Start")
-        _wait(page, start.is_enabled, 30, "Start to be enabled")
-        start.click()
-        _wait(page, lambda: ctrl.snapshot().elapsed_s is not None, 30, "the procedure to start")
-        n0, t0 = len(feed_times), time.perf_counter()
-        sim0 = ctrl.snapshot().sim_t
-        page.wait_for_timeout(3000)
-        page.screenshot(path=str(SHOTS / "2_running.png"), timeout=120_000)
+    # Click 2 and 3.
+    _start(page, ctrl)
+    n0, t0 = len(feed_times), time.perf_counter()
+    sim0 = ctrl.snapshot().sim_t
+    page.wait_for_timeout(3000)
+    page.screenshot(path=str(SHOTS / "2_running.png"), timeout=120_000)
 
-        done = ("hold", "aborted", "estopped")
-        state = _wait(page, lambda: (_text(page, "#rvc-state") in done) and _text(page, "#rvc-state"),
-                      HOLD_TIMEOUT_S, "the hold", step_ms=500)
-        wall = time.perf_counter() - t0
-        fps = (len(feed_times) - n0) / wall
-        snap = ctrl.snapshot()
-        page.screenshot(path=str(SHOTS / "3_hold.png"), timeout=120_000)
-        rcm_readout = _text(page, "#rvc-rcm-max")
-        browser.close()
+    done = ("hold", "aborted", "estopped")
+    state = _wait(page, lambda: (_text(page, "#rvc-state") in done) and _text(page, "#rvc-state"),
+                  HOLD_TIMEOUT_S, "the hold", step_ms=500)
+    wall = time.perf_counter() - t0
+    fps = (len(feed_times) - n0) / wall
+    snap = ctrl.snapshot()
+    page.screenshot(path=str(SHOTS / "3_hold.png"), timeout=120_000)
+    rcm_readout = _text(page, "#rvc-rcm-max")
 
     rtf = (snap.sim_t - sim0) / wall
     print(f"\nfeed received by Chromium: {fps:.1f} frames/s while the procedure ran "
           f"(sim {rtf:.2f}x real time, camera {1 / ctrl.world.frame_period:.0f} Hz); "
-          f"click to goal readout {click_ms:.0f} ms; procedure {snap.elapsed_s:.1f} s sim in {wall:.0f} s wall; "
-          f"RCM max {snap.rcm_max_um:.1f} um")
+          f"click to goal readout in the browser {click_ms:.0f} ms ({console.click_ms:.0f} ms of it on the server); "
+          f"procedure {snap.sim_t - sim0:.1f} s sim in {wall:.0f} s wall; RCM max {snap.rcm_max_um or float('nan'):.1f} um")
     assert state == "hold", f"the procedure ended in {state}: {snap.message}"
     assert ctrl.world.truth().phase == "lumen"
     assert float(rcm_readout) < RCM_LIMIT_UM
     assert snap.rcm_max_um < RCM_LIMIT_UM
+
+
+def test_one_operator_controls_and_leaving_stops_safely(console, browser):
+    from rvc.procedure.navigation import ACTIVE, Phase
+
+    ctrl = console.controller
+    a, client_a = _open(browser, console)
+    b, _ = _open(browser, console)
+    assert a.get_by_text("You have control.").is_visible()
+    assert b.get_by_text("View only.").is_visible()
+    assert not b.get_by_role("button", name="Set RCM").is_enabled()
+
+    # Two live tabs starve this CPU: Playwright's actionability checks (stable for two animation frames)
+    # can wait for ages, so these button presses are dispatched as DOM clicks.
+    b.get_by_role("button", name="Take control").dispatch_event("click")  # control moves to B, then back to A
+    _wait(a, lambda: a.get_by_text("View only.").is_visible(), 30, "A to become view-only")
+    a.get_by_role("button", name="Take control").dispatch_event("click")
+    _wait(a, lambda: a.get_by_text("You have control.").is_visible(), 20, "A to take control back")
+
+    a.bring_to_front()
+    _click_pixel(a, client_a, _goal(console))
+    _wait(a, lambda: ctrl.snapshot().goal_px is not None, 10, "the goal")
+    _start(a, ctrl, press="dispatch")
+    b.close()  # a watcher leaving changes nothing
+    a.wait_for_timeout(1500)
+    assert ctrl.snapshot().phase in ACTIVE
+
+    a.close()  # the operator leaving stops the procedure: the robot holds
+    s = _wait_state(ctrl, lambda s: s.phase is Phase.ABORTED, 30)
+    assert "stopped by the operator" in s.message
+    s = _wait_state(ctrl, lambda n: n.sim_t > s.sim_t + 0.6, 30)  # the joints settle (servo lag)
+    _wait_state(ctrl, lambda n: n.sim_t > s.sim_t + 0.3, 30)
+    assert np.abs(ctrl.world.robot.q_true - s.q).max() < 1e-7
+
+
+def _wait_state(ctrl, cond, timeout_s: float):
+    end = time.perf_counter() + timeout_s
+    while time.perf_counter() < end:
+        s = ctrl.wait_snapshot(ctrl.snapshot().seq, timeout=0.5)
+        if cond(s):
+            return s
+    raise AssertionError(f"timed out: phase {ctrl.snapshot().phase}, {ctrl.snapshot().message}")

@@ -1,0 +1,32 @@
+"""`rvc trials` input checks and the campaign summary keys (DESIGN.md contract)."""
+
+import pytest
+
+from rvc.cli import main
+from rvc.trials.campaign import summarize
+
+DESIGN_KEYS = {"n_trials", "n_success", "double_punctures", "aborted", "xy_error_um", "rcm_error_um", "duration_s",
+               "contact_overshoot_um", "puncture_overshoot_dz_um", "realtime_factor"}
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--eyes", "0"], "--eyes"),
+    (["--per-eye", "-1"], "--eyes, --per-eye"),
+    (["--mode", "assisted"], "operator models"),
+])
+def test_bad_campaign_arguments_are_refused_before_anything_runs(argv, message, tmp_path, capsys):
+    assert main(["trials", *argv, "--out", str(tmp_path / "c")]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "c").exists()
+
+
+def test_summary_has_the_design_keys_and_counts_from_truth():
+    trial = dict(success=True, double_puncture=False, outcome="hold", damage=[], xy_error_um=5.0, rcm_error_max_um=2.0,
+                 duration_s=20.0, mpc=True, contact_overshoot_um=30.0, contact_delay_s=0.1, contact_detected_early=False,
+                 puncture_overshoot_um=[1.0, 2.0, -8.0], sim_s=25.0)
+    failed = dict(trial, success=False, outcome="aborted", xy_error_um=None, puncture_overshoot_um=None, mpc=False)
+    s = summarize([trial, failed], wall_s=10.0)
+    assert DESIGN_KEYS <= set(s)
+    assert s["n_trials"] == 2 and s["n_success"] == 1 and s["aborted"] == 1
+    assert s["puncture_overshoot_dz_um"]["max"] == 8.0 and s["xy_error_um"]["n"] == 1
+    assert s["realtime_factor"] == pytest.approx(5.0)
