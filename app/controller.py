@@ -29,7 +29,7 @@ from rvc.trials.campaign import real_detectors
 
 CONTROL_DT = 0.004  # 250 Hz control ticks
 MAX_LAG_S = 0.1  # sim time caught up per wake-up at most; beyond that the sim falls behind
-CALL_TIMEOUT_S = 2.0
+CALL_TIMEOUT_S = 5.0
 TRAIL_LEN = 3000
 RTF_WINDOW_S = 2.0
 PROCEDURE = (Phase.ALIGN, Phase.LOWER, Phase.CONTACT, Phase.INSERT, Phase.PUNCTURE, Phase.HOLD, Phase.RETRACT)
@@ -106,11 +106,17 @@ class Controller:
 
     def call(self, fn: Callable[[ProcedureLoop], object]):
         """Run ``fn(loop)`` in the controller thread between ticks; its result or its exception."""
-        fut: Future = Future()
-        self._calls.append((fn, fut))
         if not self._thread.is_alive():
             raise RuntimeError("the controller is not running")
-        return fut.result(timeout=CALL_TIMEOUT_S)
+        fut: Future = Future()
+        self._calls.append((fn, fut))
+        try:
+            return fut.result(timeout=CALL_TIMEOUT_S)
+        except TimeoutError:
+            if fut.cancel():  # not started: it never will be
+                raise RuntimeError(f"the controller did not answer within {CALL_TIMEOUT_S:.0f} s (busy): "
+                                   "nothing was changed, try again") from None
+            return fut.result()
 
     # Operator actions (the three clicks and the stops).
     def set_goal(self, u: float, v: float) -> None:
@@ -134,9 +140,6 @@ class Controller:
             now = time.perf_counter()
             debt = min(debt + now - last, MAX_LAG_S)
             last = now
-            self._rtf_hist.append((now, self.world.clock.now()))
-            while self._rtf_hist and now - self._rtf_hist[0][0] > RTF_WINDOW_S:
-                self._rtf_hist.popleft()
             if debt < CONTROL_DT:
                 self._run_calls()
                 time.sleep(CONTROL_DT - debt)
@@ -148,6 +151,8 @@ class Controller:
     def _run_calls(self) -> None:
         while self._calls:
             fn, fut = self._calls.popleft()
+            if not fut.set_running_or_notify_cancel():
+                continue
             try:
                 fut.set_result(fn(self.loop))
             except Exception as e:  # handed back to the caller
@@ -167,9 +172,12 @@ class Controller:
             self._publish(record)
 
     def _rtf(self) -> float:
-        if len(self._rtf_hist) < 2:
-            return 1.0
-        (w0, s0), (w1, s1) = self._rtf_hist[0], self._rtf_hist[-1]
+        """Simulated over wall seconds across the last ``RTF_WINDOW_S`` of frames (1.0 until there are two)."""
+        hist = self._rtf_hist
+        hist.append((time.perf_counter(), self.world.clock.now()))
+        while len(hist) > 2 and hist[-1][0] - hist[0][0] > RTF_WINDOW_S:
+            hist.popleft()
+        (w0, s0), (w1, s1) = hist[0], hist[-1]
         return (s1 - s0) / (w1 - w0) if w1 > w0 else 1.0
 
     def _publish(self, record: dict) -> None:

@@ -40,7 +40,7 @@ def draw_overlay(image: np.ndarray, record: dict | None, plan_p: np.ndarray | No
     if record is not None:
         path = path_pixels(record, plan_p)
         if path is not None and np.all(np.isfinite(path)):
-            cv2.polylines(out, [np.round(path).astype(np.int32)], False, PATH, 1, cv2.LINE_AA)
+            cv2.polylines(out, [np.round(path).astype(np.int32)], False, PATH, 2, cv2.LINE_AA)
         if record.get("ncc_roi") is not None:
             x0, y0, x1, y1 = (int(c) for c in record["ncc_roi"])
             cv2.rectangle(out, (x0, y0), (x1, y1), ROI, 1)

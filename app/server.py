@@ -36,9 +36,9 @@ RCM_LIMIT_UM = 22.0  # paper: largest RCM error over the trials
 ELEVATION = np.deg2rad(35.0)  # the default view looks down at the bench this much
 FEED = ImagePlane(center=np.array([-7.5, 0.0, -1.0]), rotation=tilted_rotation(ELEVATION),
                   render_size=(6.4, 4.8), pixels=(640, 480))
-LOOK_AT = np.array([-3.2, 0.0, -0.8])
+LOOK_AT = np.array([-3.9, 0.0, -0.8])
 FOV = np.deg2rad(40.0)
-VIEWS = {"Both": (LOOK_AT, 17.0), "Feed": (FEED.center, 9.5), "3D": (None, 12.0)}  # target (None: the eye), distance
+VIEWS = {"Both": (LOOK_AT, 20.0), "Feed": (FEED.center, 9.5), "3D": (None, 12.0)}  # target (None: the eye), distance
 PATCH_MM = 2.5  # half side of the retina patch shown in 3-D
 READOUT_S, PLOT_S, SCENE_S = 0.1, 0.5, 0.1
 PLOT_WINDOW_S = 90.0
@@ -121,7 +121,7 @@ class Console:
     """The viser server around a running :class:`Controller`."""
 
     def __init__(self, controller: Controller, host: str = "127.0.0.1", port: int = 8080,
-                 passcode: str | None = None):
+                 passcode: str | None = None, feed_fps: float = 30.0):
         check_port_free(host, port)
         self.controller = controller
         self.passcode = passcode
@@ -137,7 +137,10 @@ class Console:
         self._seen_events = 0
         self._closed = threading.Event()
         self.feed_frames = 0  # JPEG frames pushed (for tests and the readout)
+        self._feed_period = 1.0 / feed_fps
+        self._feed_due = 0.0
         self.click_ms: float | None = None  # server time from a goal click to the refreshed readouts
+        self.click_at: float | None = None  # perf_counter() when the last goal click arrived
         try:
             self._build_scene()
         except BaseException:
@@ -202,7 +205,8 @@ class Console:
         verts = np.stack([x, y, eye.retina_z(x, y)], axis=-1).reshape(-1, 3) * MM
         n = len(g)
         i = np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None, :]
-        faces = np.concatenate([np.stack([i, i + 1, i + n], -1), np.stack([i + 1, i + n + 1, i + n], -1)]).reshape(-1, 3)
+        faces = np.concatenate([np.stack([i, i + 1, i + n], -1), np.stack([i + 1, i + n + 1, i + n], -1)])
+        faces = faces.reshape(-1, 3)
         sc.add_mesh_simple("/eye/retina", verts, faces, color=(0.93, 0.62, 0.45), side="double")
         for k, v in enumerate(eye.vessels):
             inside = np.all(np.abs(v.xy - c) < PATCH_MM * 1e-3, axis=1)
@@ -287,8 +291,8 @@ class Console:
     def _take_control(self, client: viser.ClientHandle) -> None:
         with self._lock:
             panel = self._panels.get(client.client_id)
-            if self.passcode is not None and (panel is None or panel.passcode is None or
-                                               not secrets.compare_digest(panel.passcode.value, self.passcode)):
+            given = "" if panel is None or panel.passcode is None else panel.passcode.value
+            if self.passcode is not None and not secrets.compare_digest(given.encode(), self.passcode.encode()):
                 client.add_notification("Wrong passcode", "Enter the operator passcode printed by `rvc console`.",
                                         color="red", auto_close_seconds=5.0)
                 return
@@ -322,12 +326,12 @@ class Console:
         try:
             fn()
             return True
-        except (ValueError, RuntimeError, TimeoutError) as e:
+        except (ValueError, RuntimeError) as e:
             client.add_notification(title, str(e) or type(e).__name__, color="red", auto_close_seconds=6.0)
             return False
 
     def _on_feed_click(self, event) -> None:
-        t0 = time.perf_counter()
+        t0 = self.click_at = time.perf_counter()
         client = event.client
         if not self._has_control(client):
             return
@@ -378,14 +382,15 @@ class Console:
             self._history.append(s.record)
             while self._history and s.record["t"] - self._history[0]["t"] > PLOT_WINDOW_S:
                 self._history.popleft()
-        if s.image is not None:
+        now = time.perf_counter()
+        if s.image is not None and now >= self._feed_due - 0.25 * self._feed_period:  # a little jitter is fine
+            self._feed_due = max(self._feed_due + self._feed_period, now - self._feed_period)
             min_conf = self.controller.loop.params.min_tip_confidence
             self.feed.image = draw_overlay(s.image, s.record, s.plan_p, min_conf, _status_line(s))
             self.feed_frames += 1
         self._announce(s)
-        now = time.perf_counter()
-        for key, period, fn in (("scene", SCENE_S, lambda: self._update_scene(s)),
-                                ("readout", READOUT_S, lambda: self._refresh_all(s)), ("plot", PLOT_S, self._update_plots)):
+        for key, period, fn in (("scene", SCENE_S, lambda: self._update_scene(s)), ("plot", PLOT_S, self._update_plots),
+                                ("readout", READOUT_S, lambda: self._refresh_all(s))):
             if now >= due[key]:
                 fn()
                 due[key] = now + period
@@ -491,18 +496,20 @@ def readout_html(s: Snapshot, gamma: float, frames: int, click_ms: float | None)
 
 
 def serve(scenario, host: str = "127.0.0.1", port: int = 8080, allow_remote: bool = False,
-          passcode: str | None = None, detectors=real_detectors) -> Console:
+          passcode: str | None = None, detectors=real_detectors, feed_fps: float = 30.0) -> Console:
     """Check the host policy and the port, start the controller and the console, print the URL."""
+    if passcode is not None and not passcode.strip():
+        raise ConsoleError("--passcode must not be empty")
+    if not 1.0 <= feed_fps <= 120.0:
+        raise ConsoleError(f"--feed-fps must be in 1..120, got {feed_fps:g}")
     check_host(host, allow_remote)
     check_port_free(host, port)
-    if is_loopback(host):
-        passcode = None
-    elif passcode is None:
+    if passcode is None and not is_loopback(host):
         passcode = secrets.token_urlsafe(6)
     controller = Controller(scenario, detectors)
     controller.start()
     try:
-        console = Console(controller, host, port, passcode)
+        console = Console(controller, host, port, passcode, feed_fps)
     except BaseException:
         controller.close()
         raise

@@ -245,6 +245,9 @@ def _eval_contact(args) -> dict:
     return result
 
 
+EVAL_POST_S = 1.0  # held-out puncture sequences run this long past the true puncture
+
+
 def _puncture_sequences(scenario, n: int, seeds: range, start: int, speed: float):
     """Yield ``n`` fresh puncture sequences (one at a time: each holds its full frames)."""
     from rvc.sim.sequences import puncture_sequence
@@ -252,7 +255,7 @@ def _puncture_sequences(scenario, n: int, seeds: range, start: int, speed: float
     show, made, k = _progress("render and score puncture sequences"), 0, start
     while made < n:
         try:
-            seq = puncture_sequence(scenario, seeds[k], speed=speed)
+            seq = puncture_sequence(scenario, seeds[k], speed=speed, post_s=(EVAL_POST_S, EVAL_POST_S))
         except RuntimeError as e:  # no vein near the view, or the tip met no vein wall
             print(f"skipped: {e}")
         else:
@@ -276,6 +279,8 @@ def _eval_puncture(args) -> dict:
     result = {"kind": "puncture", "scenario": args.scenario or "default",
               "heldout_seeds": f"{HELDOUT_SEEDS.start}+{args.start}", "insertion_speed_mm_s": INSERT_SPEED * 1e3,
               "crop_centre": "true tip pixel (the tip detector is scored by rvc eval tip)",
+              "detector_armed": "at the start of insertion, 0-20 um past the true first contact",
+              "window_s": f"{EVAL_POST_S} s past the true puncture (no detection by then: missed)",
               "delay": "exposure time of the frame the detector fired on minus the true puncture time",
               "dz": "implied = delay x speed x |dir_z|; robot = kinematic tip descent since the puncture; "
                     "tip = true tip descent since the wall gave (includes the pop)",
@@ -341,7 +346,8 @@ def _trials(args) -> int:
 def _console(args) -> int:
     from app.server import serve
 
-    console = serve(load_scenario(args.scenario), args.host, args.port, args.allow_remote, args.passcode)
+    console = serve(load_scenario(args.scenario), args.host, args.port, args.allow_remote, args.passcode,
+                    feed_fps=args.feed_fps)
     try:
         while True:
             time.sleep(1.0)
@@ -425,6 +431,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                                  "(taking control then needs the operator passcode)")
     o.add_argument("--passcode", default=None, help="operator passcode to take control (with --allow-remote it is "
                                                     "required: default a random one, printed)")
+    o.add_argument("--feed-fps", type=float, default=30.0, help="most feed frames per second pushed to browsers "
+                                                               "(lower it for slow browsers, e.g. software WebGL)")
     o.set_defaults(func=_console)
 
     b = sub.add_parser("bench", help="time the hot paths")

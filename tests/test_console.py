@@ -132,3 +132,8 @@ def test_overlay_draws_on_a_copy():
 def test_empty_passcode_is_refused(capsys):
     assert main(["console", "--passcode", " "]) == 2
     assert "--passcode must not be empty" in capsys.readouterr().err
+
+
+def test_feed_rate_is_checked(capsys):
+    assert main(["console", "--feed-fps", "0"]) == 2
+    assert "--feed-fps must be in 1..120" in capsys.readouterr().err

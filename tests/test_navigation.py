@@ -9,7 +9,7 @@ from rvc.procedure import navigation as nav
 from rvc.procedure.navigation import Command, NavState, Observation, Phase, ProcedureParams
 from rvc.types import TipEstimate
 
-P = ProcedureParams(mpc=False)
+P = ProcedureParams(mpc=False, settle_frames=3)
 AXIS = np.array([np.cos(np.radians(25)), 0.0, -np.sin(np.radians(25))])
 
 

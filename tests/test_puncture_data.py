@@ -11,7 +11,7 @@ from rvc.perception.puncture_detector import PunctureDetector
 from rvc.perception.puncture_eval import first_trigger
 from rvc.perception.puncture_net import CROP, HORIZON, NETWORK_HZ, PunctureNet, crop_around
 from rvc.perception.puncture_train import PunctureEvent, load_puncture_set, sample_clip, train_puncture
-from rvc.perception.weights import WeightsError, save_weights
+from rvc.perception.weights import WeightsError, load_weights, save_weights
 from rvc.sim.sequences import puncture_sequence, write_puncture_set
 from rvc.types import Frame
 
@@ -93,6 +93,14 @@ def test_detector_steps_at_7hz_and_reset_forgets(weights):
     assert det.update(Frame(images[0], 1.2), (320, 240)).probability != pytest.approx(first, abs=1e-7)  # state carried
     det.reset()
     assert det.update(Frame(images[0], 2.0), (320, 240)).probability == pytest.approx(first, abs=1e-6)
+
+
+def test_detector_probability_is_the_networks_on_the_tip_crop(weights):
+    net = load_weights(PunctureNet(), weights)
+    img = np.random.default_rng(2).integers(0, 255, (480, 640, 3), dtype=np.uint8)
+    x = torch.from_numpy(crop_around(img, (100, 400)).copy()).permute(2, 0, 1)[None].float() / 255.0
+    p, _ = net.step(x, None)
+    assert PunctureDetector(weights).update(Frame(img, 0.0), (100, 400)).probability == pytest.approx(float(p), abs=1e-4)
 
 
 def test_detector_latches_after_consecutive_steps(weights):

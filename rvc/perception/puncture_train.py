@@ -117,7 +117,8 @@ def train_puncture(train_dir: Path, out: Path, steps: int, n: int | None = None,
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps,
                                                 pct_start=min(0.3, max(0.1, 2.0 / steps)))  # >= 2 warm-up steps
     log(f"puncture training: {len(events)} events, {sum(len(e.t) for e in events)} frames, {steps} steps of "
-        f"{batch} clips x {HORIZON} steps (encoder gradients through the last {grad_steps or HORIZON}); checkpoints to {out} every {save_every} steps")
+        f"{batch} clips x {HORIZON} steps (encoder gradients through the last {grad_steps or HORIZON}); "
+        f"checkpoints to {out} every {save_every} steps")
     t0, recent = time.time(), []
     net.train()
     for step in range(1, steps + 1):
@@ -135,7 +136,7 @@ def train_puncture(train_dir: Path, out: Path, steps: int, n: int | None = None,
         sched.step()
         recent.append((loss.item(), ((logits.detach() > 0) == (y > 0.5)).float().mean().item()))
         if step % 10 == 0 or step == steps:
-            mean_loss, acc = (float(x) for x in np.mean(recent, axis=0))
+            mean_loss, acc = (float(v) for v in np.mean(recent, axis=0))
             recent.clear()
             log(f"puncture step {step}/{steps} loss {mean_loss:.3f} step-accuracy {acc:.3f} "
                 f"lr {sched.get_last_lr()[0]:.2e} ({time.time() - t0:.0f} s)")

@@ -54,7 +54,7 @@ class ProcedureParams:
     lower_speed_m_s: float = 0.2e-3
     insert_speed_m_s: float = 0.1e-3
     max_align_step_m: float = 0.5e-3  # one servo waypoint at most this far
-    settle_frames: int = 3  # frames averaged at rest before judging alignment
+    settle_frames: int = 5  # frames whose median tip pixel judges the alignment (robust to outliers)
     contact_settle_s: float = 0.1  # pause between contact and insertion
     max_lowering_m: float = 3.0e-3  # no contact within this much lowering -> abort
     max_insertion_m: float = 150e-6  # hard cap on insertion past contact (never reaches the far wall)
@@ -218,14 +218,14 @@ def _servoing_tip(state: NavState, obs: Observation, params: ProcedureParams):
 
 
 def _settled_px(state: NavState, obs: Observation, px: np.ndarray, params: ProcedureParams):
-    """Add this frame's tip pixel while at rest; the mean once ``settle_frames`` are in."""
+    """Add this frame's tip pixel while at rest; their median once ``settle_frames`` are in."""
     if not obs.motion_done:
         return state, None
     recent = state.recent_px + ((float(px[0]), float(px[1])),)
     state = dataclasses.replace(state, recent_px=recent)
     if len(recent) < params.settle_frames:
         return state, None
-    return state, np.mean(recent[-params.settle_frames:], axis=0)
+    return state, np.median(recent[-params.settle_frames:], axis=0)
 
 
 def _align(state: NavState, obs: Observation, params: ProcedureParams):
@@ -238,17 +238,17 @@ def _align(state: NavState, obs: Observation, params: ProcedureParams):
     goal = np.array(state.goal_px)
     if params.mpc and not obs.motion_done and np.linalg.norm(goal - px) > 3 * params.alpha_px:
         return _servo_move(state, obs, px, params)
-    state, mean = _settled_px(state, obs, px, params)
-    if mean is None:
+    state, median = _settled_px(state, obs, px, params)
+    if median is None:
         return state, Command()
-    if np.linalg.norm(goal - mean) <= params.alpha_px:
+    if np.linalg.norm(goal - median) <= params.alpha_px:
         start_contact = not state.contact_armed
         z0 = state.lower_start_z if state.lower_start_z is not None else float(obs.tip_xyz[2])
         state = _enter(state, Phase.LOWER, obs.t, "aligned" if start_contact else "realigned",
                        contact_armed=True, lower_start_z=z0, servo=restart_reference(state.servo))
         return _move(state, obs.tip_xyz - np.array([0, 0, params.eta_m]), params.lower_speed_m_s,
                      start_contact=start_contact)
-    return _servo_move(state, obs, mean, params)
+    return _servo_move(state, obs, median, params)
 
 
 def _servo_move(state: NavState, obs: Observation, tip_px: np.ndarray, params: ProcedureParams):
@@ -262,7 +262,7 @@ def _lower(state: NavState, obs: Observation, params: ProcedureParams):
 
     Without MPC each step starts from rest after the drift was judged on
     ``settle_frames`` frames; with MPC the next step is queued before the last
-    one ends and the drift is judged on a rolling mean, so the needle descends
+    one ends and the drift is judged on a rolling median, so the needle descends
     smoothly (the tip barely moves in the image during Z motion).
     """
     if obs.contact:
@@ -276,14 +276,14 @@ def _lower(state: NavState, obs: Observation, params: ProcedureParams):
     if params.mpc:
         recent = (state.recent_px + ((float(px[0]), float(px[1])),))[-params.settle_frames:]
         state = dataclasses.replace(state, recent_px=recent)
-        mean = np.mean(recent, axis=0) if len(recent) == params.settle_frames else None
+        median = np.median(recent, axis=0) if len(recent) == params.settle_frames else None
     else:
-        state, mean = _settled_px(state, obs, px, params)
-    if mean is None:
+        state, median = _settled_px(state, obs, px, params)
+    if median is None:
         return state, Command()
-    if np.linalg.norm(np.array(state.goal_px) - mean) > params.alpha_px:
+    if np.linalg.norm(np.array(state.goal_px) - median) > params.alpha_px:
         state = _enter(state, Phase.ALIGN, obs.t, "drift", servo=restart_reference(state.servo))
-        return _servo_move(state, obs, mean, params)
+        return _servo_move(state, obs, median, params)
     if not params.mpc:
         return _move(state, obs.tip_xyz - np.array([0, 0, params.eta_m]), params.lower_speed_m_s)
     if state.waypoint is not None and obs.tip_xyz[2] - state.waypoint[2] > params.eta_m / 2:

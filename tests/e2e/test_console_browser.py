@@ -4,8 +4,12 @@ on the default scenario, then the procedure alone until the hold.
 Needs ``apt-get install -y chromium`` and ``pip install playwright`` (never
 ``playwright install``).  The console runs in this process so the test can read
 the controller's world (ground truth) and the browser's camera.  Screenshots go
-to ``out/console_e2e/``.  ``RVC_E2E_ORACLE=1`` swaps the perception for the
-simulator's oracles, to develop the console apart from the networks.
+to ``out/console_e2e/``.
+
+The perception here is the simulator's ORACLE detectors: this test checks the
+console (feed, clicks, controls, 3D view, readouts, operators) and the loop
+behind it, not the networks, whose accuracy ``rvc eval`` measures.
+``RVC_E2E_PERCEPTION=real`` runs it with the shipped networks instead.
 """
 
 from __future__ import annotations
@@ -26,6 +30,9 @@ FLAGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--use-angle=swiftsh
 HOLD_TIMEOUT_S = float(os.environ.get("RVC_E2E_TIMEOUT_S", "900"))  # the sim may run well below real time here
 FEED_MSG_BYTES = 20_000  # websocket messages this large are feed JPEGs
 SHOTS = Path("out/console_e2e")
+RAF_FPS = """() => new Promise(done => { let n = 0; const t0 = performance.now(); const f = () => { n++;
+  if (performance.now() - t0 < 2000) requestAnimationFrame(f); else done(n * 1000 / (performance.now() - t0)); };
+  requestAnimationFrame(f); })"""  # the page's animation frames per second (the canvas redraws at most this often)
 LARGEST_CANVAS = """() => { const r = [...document.querySelectorAll('canvas')].map(c => c.getBoundingClientRect())
   .sort((a, b) => b.width * b.height - a.width * a.height)[0];
   return {x: r.x, y: r.y, width: r.width, height: r.height}; }"""  # the 3-D canvas (uPlot draws on small ones)
@@ -41,13 +48,13 @@ def _free_port() -> int:
 
 
 def _detectors():
-    if os.environ.get("RVC_E2E_ORACLE") == "1":
-        from rvc.sim.oracles import OracleContactDetector, OraclePunctureDetector, OracleTipDetector
+    if os.environ.get("RVC_E2E_PERCEPTION") == "real":
+        from rvc.trials.campaign import real_detectors
 
-        return lambda w: (OracleTipDetector(w), OracleContactDetector(w), OraclePunctureDetector(w))
-    from rvc.trials.campaign import real_detectors
+        return real_detectors
+    from rvc.sim.oracles import OracleContactDetector, OraclePunctureDetector, OracleTipDetector
 
-    return real_detectors
+    return lambda w: (OracleTipDetector(w), OracleContactDetector(w), OraclePunctureDetector(w))
 
 
 @pytest.fixture
@@ -144,6 +151,7 @@ def test_three_clicks_to_hold_in_chromium(console, browser):
     _click_pixel(page, client, goal)
     _wait(page, lambda: _text(page, "#rvc-goal") != "-", 10, "the goal readout", step_ms=5)
     click_ms = (time.perf_counter() - t_click) * 1e3
+    click_in_ms = (console.click_at - t_click) * 1e3
     set_goal = ctrl.snapshot().goal_px
     assert set_goal is not None and np.hypot(*(np.asarray(set_goal) - goal)) < 2.5, (set_goal, goal)
     page.screenshot(path=str(SHOTS / "1_goal.png"), timeout=120_000)
@@ -154,6 +162,7 @@ def test_three_clicks_to_hold_in_chromium(console, browser):
     sim0 = ctrl.snapshot().sim_t
     page.wait_for_timeout(3000)
     page.screenshot(path=str(SHOTS / "2_running.png"), timeout=120_000)
+    raf_fps = page.evaluate(RAF_FPS)
 
     done = ("hold", "aborted", "estopped")
     state = _wait(page, lambda: (_text(page, "#rvc-state") in done) and _text(page, "#rvc-state"),
@@ -165,9 +174,11 @@ def test_three_clicks_to_hold_in_chromium(console, browser):
     rcm_readout = _text(page, "#rvc-rcm-max")
 
     rtf = (snap.sim_t - sim0) / wall
-    print(f"\nfeed received by Chromium: {fps:.1f} frames/s while the procedure ran "
+    print(f"\nfeed received by Chromium: {fps:.1f} frames/s while the procedure ran, page at {raf_fps:.1f} "
+          "animation frames/s "
           f"(sim {rtf:.2f}x real time, camera {1 / ctrl.world.frame_period:.0f} Hz); "
-          f"click to goal readout in the browser {click_ms:.0f} ms ({console.click_ms:.0f} ms of it on the server); "
+          f"click to goal readout in the browser {click_ms:.0f} ms (browser to server {click_in_ms:.0f} ms, "
+          f"server {console.click_ms:.0f} ms); "
           f"procedure {snap.sim_t - sim0:.1f} s sim in {wall:.0f} s wall; RCM max {snap.rcm_max_um or float('nan'):.1f} um")
     assert state == "hold", f"the procedure ended in {state}: {snap.message}"
     assert ctrl.world.truth().phase == "lumen"
