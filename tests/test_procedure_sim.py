@@ -32,3 +32,27 @@ def test_back_to_back_procedures_end_in_hold_with_the_tip_in_the_lumen():
     again = run_eye(load_scenario(), eye=0, per_eye=1, mpc_from=1, detectors=oracle_detectors)
     assert again[0]["xy_error_um"] == pytest.approx(trials[0]["xy_error_um"], abs=1e-9)
     assert np.allclose(again[0]["telemetry"][-1]["q"], trials[0]["telemetry"][-1]["q"])
+
+
+class _BrokenTip:
+    def detect(self, frame):
+        raise ValueError("weights gave NaN")
+
+    def reset(self):
+        pass
+
+
+def test_a_failing_detector_ends_in_a_safe_explained_stop():
+    from rvc.procedure.loop import ProcedureLoop
+    from rvc.sim.world import SimWorld
+
+    world = SimWorld(load_scenario())
+    loop = ProcedureLoop(world.robot, world.camera, _BrokenTip(), OracleContactDetector(world),
+                         OraclePunctureDetector(world), kin=world.kin)
+    loop.set_goal((320, 240))
+    loop.set_rcm()
+    loop.request("start")
+    with pytest.raises(ValueError, match="NaN"):
+        loop.run(world.step, world.clock.now, lambda lp: False, 1.0)
+    assert loop.state.phase.value == "aborted" and "weights gave NaN" in loop.state.message
+    assert loop.plan is None and not np.any(world.robot.last_sent)

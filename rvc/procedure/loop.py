@@ -185,7 +185,13 @@ class ProcedureLoop:
             request = self._requests.popleft() if self._requests else None
             if request == "reset":
                 self._estopped = False
-            return self._process(frame, js, request)
+            try:
+                return self._process(frame, js, request)
+            except Exception as e:  # noqa: BLE001 - any failure in a cycle ends in a safe, explained stop
+                self._stop_motion()
+                self.state, _ = nav.abort(self.state, frame.t, f"procedure cycle failed: {type(e).__name__}: {e}")
+                self.events.append((frame.t, "aborted", self.state.message))
+                raise
 
     def _process(self, frame, js, request: str | None) -> dict:
         p = self.params

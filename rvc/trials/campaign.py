@@ -144,6 +144,10 @@ def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int) -> dict
 
     done = (Phase.HOLD, Phase.ABORTED, Phase.ESTOPPED)
     loop.run(advance, world.clock.now, lambda lp: (rec.frame(), lp.state.phase in done)[1], TRIAL_LIMIT_S)
+    timed_out = loop.state.phase not in done
+    if timed_out:  # the operator stops a procedure that has not finished in the campaign's time
+        loop.request("stop")
+        loop.run(advance, world.clock.now, lambda lp: lp.state.phase in done, 1.0)
     loop.run(advance, world.clock.now, lambda lp: False, 0.3)  # let the stop settle: the overshoot is measured at rest
     wall = time.perf_counter() - wall0
     g = world.truth()
@@ -158,8 +162,8 @@ def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int) -> dict
         "trial": index,
         "eye_seed": world.scenario.seed,
         "mpc": loop.params.mpc,
-        "outcome": st.phase.value,
-        "message": st.message,
+        "outcome": "timeout" if timed_out else st.phase.value,
+        "message": f"not finished within {TRIAL_LIMIT_S:.0f} s: stopped" if timed_out else st.message,
         "goal_px": [float(goal_px[0]), float(goal_px[1])],
         "xy_error_um": xy_um,
         "rcm_error_max_um": rec.rcm_max * 1e6,
