@@ -52,9 +52,10 @@ def test_controller_three_clicks_estop_and_reset():
 
         ctrl.estop()
         s = wait_for(ctrl, lambda s: s.phase is Phase.ESTOPPED, 10, "the E-stop")
+        time.sleep(0.2)  # the servo settles exponentially within its stopping distance...
         q0 = ctrl.world.robot.q_true.copy()
-        time.sleep(0.3)
-        assert ctrl.world.robot.q_true == pytest.approx(q0, abs=1e-9)
+        time.sleep(0.3)  # ...then nothing moves by a tenth of the encoder resolution (1 um, 25 urad)
+        assert ctrl.world.robot.q_true == pytest.approx(q0, abs=1e-7)
         assert s.elapsed_s is None and s.plan_p is None
 
         ctrl.request("reset")
