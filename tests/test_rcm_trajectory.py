@@ -5,20 +5,9 @@ import pinocchio as pin
 import pytest
 
 from rvc.control.rcm_trajectory import RcmTrajectoryOptimizer, rcm_error_m, rcm_goal_rotation
-from rvc.robot.kinematics import SherKinematics
 
 Q0 = np.array([0.001, -0.002, 0.0, 0.05, -0.1])
 RCM_M = 0.02
-
-
-@pytest.fixture(scope="module")
-def kin():
-    return SherKinematics()
-
-
-@pytest.fixture(scope="module")
-def opt():
-    return RcmTrajectoryOptimizer()
 
 
 @pytest.fixture(scope="module")

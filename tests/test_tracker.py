@@ -3,21 +3,10 @@
 import numpy as np
 import pytest
 
-from rvc.control.rcm_trajectory import RcmTrajectoryOptimizer, rcm_error_m, rcm_goal_rotation
+from rvc.control.rcm_trajectory import rcm_error_m, rcm_goal_rotation
 from rvc.control.tracker import TrajectoryTracker
-from rvc.robot.kinematics import SherKinematics
 
 Q0 = np.array([0.0, 0.001, -0.001, -0.08, 0.12])
-
-
-@pytest.fixture(scope="module")
-def kin():
-    return SherKinematics()
-
-
-@pytest.fixture(scope="module")
-def opt():
-    return RcmTrajectoryOptimizer()
 
 
 @pytest.fixture(scope="module")
