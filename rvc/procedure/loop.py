@@ -20,7 +20,6 @@ stops the robot at once, inside the caller's thread.
 
 from __future__ import annotations
 
-import dataclasses
 import threading
 import time
 from collections import deque

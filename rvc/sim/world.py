@@ -21,7 +21,7 @@ from rvc.sim.clock import SimClock
 from rvc.sim.eye import Eye
 from rvc.sim.microscope import CameraState, MicroscopeRenderer, RenderScene, project
 from rvc.sim.sher import SimSher
-from rvc.sim.tissue import LUMEN, NeedleTissue
+from rvc.sim.tissue import NeedleTissue
 from rvc.types import Frame
 
 START_HEIGHT_M = 1.2e-3  # tip above the retina at q = 0
