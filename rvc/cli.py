@@ -155,14 +155,21 @@ def _puncture_dataset(args) -> int:
 
 
 TRAIN_DEFAULTS = {
-    "tip": {"data": "data/tip", "n": 1500, "steps": 1500, "lr": 2e-3, "out": "models/tip_net.pt"},
-    "puncture": {"data": "data/puncture", "steps": 700, "lr": 1e-3, "out": "models/puncture_net.pt"},
+    "tip": {"data": "data/tip", "n": 1500, "steps": 1500, "lr": 2e-3, "batch": 16, "out": "models/tip_net.pt"},
+    "puncture": {"data": "data/puncture", "steps": 3000, "lr": 3e-3, "batch": 32, "out": "models/puncture_net.pt"},
+    "puncture-full": {"data": "data/puncture", "steps": 700, "lr": 1e-3, "batch": 2, "out": "models/puncture_net.pt"},
 }
 
 
 def _train_puncture(args) -> int:
-    from rvc.perception.puncture_train import train_puncture
+    from rvc.perception.puncture_train import train_puncture, train_puncture_head
 
+    if args.stage == "head":
+        facts = train_puncture_head(Path(args.data) / "train", Path(args.out), Path(args.encoder_init or "models/tip_net.pt"),
+                                    steps=args.steps, n=args.n, batch=args.batch, lr=args.lr, seed=args.seed,
+                                    looks=args.looks, log=lambda m: print(m, flush=True))
+        print(json.dumps(facts), flush=True)
+        return 0
     facts = train_puncture(Path(args.data) / "train", Path(args.out), steps=args.steps, n=args.n, batch=args.batch,
                            lr=args.lr, seed=args.seed, init=Path(args.init) if args.init else None,
                            encoder_init=Path(args.encoder_init) if args.encoder_init else None,
@@ -176,7 +183,8 @@ def _train(args) -> int:
 
     from rvc.perception.tip_train import train_tip
 
-    for k, v in TRAIN_DEFAULTS[args.kind].items():
+    defaults = "puncture-full" if args.kind == "puncture" and args.stage == "full" else args.kind
+    for k, v in TRAIN_DEFAULTS[defaults].items():
         if getattr(args, k) is None:
             setattr(args, k, v)
     torch.set_num_threads(args.threads)
@@ -184,8 +192,9 @@ def _train(args) -> int:
         return _train_puncture(args)
     data = Path(args.data)
     train_dir = _tip_set(data / "train", "train", args.n)
-    facts = train_tip(train_dir, Path(args.out), steps=args.steps, seed=args.seed, lr=args.lr,
-                      init=Path(args.init) if args.init else None)
+    facts = train_tip(train_dir, Path(args.out), steps=args.steps, batch=args.batch, seed=args.seed, lr=args.lr,
+                      init=Path(args.init) if args.init else None, crop=args.crop,
+                      log=lambda m: print(m, flush=True))
     print(json.dumps(facts))
     return 0
 
@@ -382,13 +391,18 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--data", default=None, help="dataset folder, with train/ in it (tip: data/tip, rendered there "
                                                  "first if missing; puncture: data/puncture, from `rvc dataset puncture`)")
     t.add_argument("--n", type=int, default=None, help="training images (tip: 1500) or events (puncture: all)")
-    t.add_argument("--steps", type=int, default=None, help="tip: 1500, puncture: 700")
+    t.add_argument("--steps", type=int, default=None, help="tip: 1500, puncture: 3000 head, 700 full")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=2)
-    t.add_argument("--lr", type=float, default=None, help="peak learning rate of the one-cycle schedule (tip: 2e-3, puncture: 1e-3)")
+    t.add_argument("--lr", type=float, default=None, help="peak learning rate of the one-cycle schedule (tip: 2e-3, puncture: 3e-3 head, 1e-3 full)")
     t.add_argument("--init", default=None, help="continue from these weights instead of from scratch")
-    t.add_argument("--encoder-init", default=None, help="puncture: start the encoder from these tip-network weights")
-    t.add_argument("--batch", type=int, default=2, help="puncture: clips per step")
+    t.add_argument("--encoder-init", default=None, help="puncture: start the encoder from these tip-network weights (head stage: models/tip_net.pt)")
+    t.add_argument("--batch", type=int, default=None, help="images (tip: 16) or clips (puncture: 32 head, 2 full) per step")
+    t.add_argument("--stage", choices=["head", "full"], default="head",
+                   help="puncture: head = encoder from the tip network, frozen, recurrent head trained on cached "
+                        "features (minutes); full = end to end with the paper's loss from --init (hours)")
+    t.add_argument("--looks", type=int, default=3, help="puncture head: cached looks per event (1 as rendered + augmented)")
+    t.add_argument("--crop", type=int, default=128, help="tip: side of the training crops, px")
     t.add_argument("--save-every", type=int, default=50, help="puncture: checkpoint to --out every this many steps")
     t.add_argument("--out", default=None, help="tip: models/tip_net.pt, puncture: models/puncture_net.pt")
     t.set_defaults(func=_train)

@@ -102,14 +102,20 @@ class MotionConfig:
     breathing_hz: float = _f(0.2, 0.0, 2.0, "breathing frequency")
 
 
-FAULT_KINDS = ("magnification_change", "microscope_bump", "camera_freeze", "dropped_frames")
+FAULT_KINDS = ("magnification_change", "microscope_bump", "camera_freeze", "dropped_frames", "latency_spike",
+               "tip_occlusion", "glare", "encoder_glitch", "comm_loss", "breathing", "browser_disconnect")
 
 
 @dataclass(frozen=True)
 class FaultConfig:
     """One injected fault (``[[faults]]``); ``value`` is kind-specific:
     magnification_change -> new px/mm, microscope_bump -> image shift in px,
-    dropped_frames -> fraction dropped, camera_freeze -> unused."""
+    dropped_frames -> fraction dropped, latency_spike -> extra frame latency in ms,
+    tip_occlusion / glare -> radius in px of a dark (debris, blood) / saturated (light-pipe
+    reflex) patch over the tip, encoder_glitch -> um added to the X encoder reading,
+    breathing -> eye motion amplitude in um (at ``motion.breathing_hz``); camera_freeze,
+    comm_loss (no commands reach the robot, no readings come back) and browser_disconnect
+    (the controlling browser leaves; the console acts on it) -> unused."""
 
     kind: str = _choice("camera_freeze", FAULT_KINDS, "what goes wrong")
     at_s: float = _f(0.0, 0.0, 3600.0, "start time after the procedure clock starts")

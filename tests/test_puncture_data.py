@@ -10,7 +10,9 @@ from rvc.config import load_scenario
 from rvc.perception.puncture_detector import PunctureDetector
 from rvc.perception.puncture_eval import first_trigger
 from rvc.perception.puncture_net import CROP, HORIZON, NETWORK_HZ, PunctureNet, crop_around
-from rvc.perception.puncture_train import PunctureEvent, load_puncture_set, sample_clip, train_puncture
+from rvc.perception.puncture_train import (PunctureEvent, load_puncture_set, sample_clip, train_puncture,
+                                           train_puncture_head)
+from rvc.perception.tip_net import TipNet
 from rvc.perception.weights import WeightsError, load_weights, save_weights
 from rvc.sim.sequences import puncture_sequence, write_puncture_set
 from rvc.types import Frame
@@ -29,9 +31,9 @@ def weights(tmp_path_factory):
     return path
 
 
-def _event(n=40, tp=0.7):
+def _event(n=40, tp=0.7, insert_t=0.4):
     rng = np.random.default_rng(0)
-    return PunctureEvent(rng.integers(0, 255, (n, CROP, CROP, 3), dtype=np.uint8), np.arange(n) / 30.0, tp)
+    return PunctureEvent(rng.integers(0, 255, (n, CROP, CROP, 3), dtype=np.uint8), np.arange(n) / 30.0, tp, insert_t)
 
 
 @pytest.mark.slow
@@ -46,19 +48,24 @@ def test_puncture_sequence_ends_past_the_true_puncture(seq):
     assert seq.kinematic_z_m[-1] < seq.kinematic_z_m[seq.insert_index]
 
 
-def test_labels_start_one_network_period_after_the_puncture():
-    ev = _event()
+def test_clips_start_anywhere_and_labels_follow_the_puncture_by_one_period():
+    ev = _event(n=90, tp=1.8, insert_t=1.2)
     rng = np.random.default_rng(1)
-    for _ in range(200):
-        idx, y = sample_clip(ev, rng)
-        assert idx.shape == y.shape == (HORIZON,) and np.all(np.diff(idx) >= 0)
-        steps = np.diff(ev.t[idx])[idx[:-1] > 0]  # ticks before the first frame repeat it
+    first_positive = set()
+    for _ in range(300):
+        idx, y, m = sample_clip(ev, rng)
+        assert idx.shape == y.shape == m.shape == (HORIZON,) and np.all(np.diff(idx) >= 0)
+        assert m[0] == 1 and np.all(np.diff(m) <= 0)  # masked only past the event's last frame
+        steps = np.diff(ev.t[idx[m > 0]])
         assert np.all(np.abs(steps - 1 / NETWORK_HZ) < 1 / 30 + 1e-9)  # 30 Hz -> 7 Hz
+        assert ev.t[idx[0]] >= ev.insert_t - 1.0 - 1 / 30
         t = ev.t[idx]
-        assert np.array_equal(y, (t >= ev.puncture_time + 1 / NETWORK_HZ - 1e-9).astype(np.float32))
-        if y.any():  # the first positive step is 1-2 network steps after the first step showing the puncture
+        assert np.array_equal(y, (t >= ev.puncture_time + 1 / NETWORK_HZ - 1e-9) * m)
+        if y.any() and t[0] < ev.puncture_time:  # the first positive step: 1-2 network steps after the first showing it
             shows = int(np.argmax(t >= ev.puncture_time))
             assert 1 <= int(np.argmax(y)) - shows <= 2
+            first_positive.add(int(np.argmax(y)))
+    assert len(first_positive) >= 8  # the event falls anywhere in the clip, not only at its end
 
 
 @pytest.mark.slow
@@ -72,11 +79,27 @@ def test_written_event_loads(tmp_path):
 @pytest.mark.slow
 def test_one_tiny_training_step_is_finite_and_saves(tmp_path):
     ev = _event()
-    np.savez(tmp_path / "event_0000.npz", crops=ev.crops, t=ev.t, puncture_time=ev.puncture_time)
+    np.savez(tmp_path / "event_0000.npz", crops=ev.crops, t=ev.t, puncture_time=ev.puncture_time, insert_index=12)
     out = tmp_path / "p.pt"
     facts = train_puncture(tmp_path, out, steps=1, batch=1, log=lambda m: None)
     assert np.isfinite(facts["final_loss"]) and facts["events"] == 1
     PunctureDetector(out)  # the checkpoint loads
+
+
+@pytest.mark.slow
+def test_head_stage_trains_on_cached_features_with_the_tip_encoder(tmp_path):
+    ev = _event(n=20, tp=0.4)
+    np.savez(tmp_path / "event_0000.npz", crops=ev.crops, t=ev.t, puncture_time=ev.puncture_time, insert_index=12)
+    torch.manual_seed(0)
+    tip = TipNet()
+    save_weights(tip, tmp_path / "tip.pt")
+    out = tmp_path / "p.pt"
+    facts = train_puncture_head(tmp_path, out, tmp_path / "tip.pt", steps=3, batch=4, looks=2, log=lambda m: None)
+    assert np.isfinite(facts["final_loss"]) and facts["stage"] == "head"
+    net = load_weights(PunctureNet(), out)
+    tip = load_weights(TipNet(), tmp_path / "tip.pt")  # as saved (half precision), as the head stage read it
+    assert torch.equal(net.encoder[4][0].conv1.weight, tip.layer1[0].conv1.weight)  # the frozen tip encoder
+    PunctureDetector(out)
 
 
 def test_detector_steps_at_7hz_and_reset_forgets(weights):
@@ -100,7 +123,8 @@ def test_detector_probability_is_the_networks_on_the_tip_crop(weights):
     img = np.random.default_rng(2).integers(0, 255, (480, 640, 3), dtype=np.uint8)
     x = torch.from_numpy(crop_around(img, (100, 400)).copy()).permute(2, 0, 1)[None].float() / 255.0
     p, _ = net.step(x, None)
-    assert PunctureDetector(weights).update(Frame(img, 0.0), (100, 400)).probability == pytest.approx(float(p), abs=1e-4)
+    det = PunctureDetector(weights, bf16=False)
+    assert det.update(Frame(img, 0.0), (100, 400)).probability == pytest.approx(float(p), abs=1e-4)
 
 
 def test_detector_latches_after_consecutive_steps(weights):

@@ -22,8 +22,12 @@ def make(kin, q0=None, **cfg):
     return robot, clock
 
 
-def run(robot, clock, seconds, dt=DT):
+def run(robot, clock, seconds, dt=DT, command=None):
+    """Advance ``seconds``; ``command`` is re-sent every ``dt`` (as the control loop does: the
+    robot's IO watchdog drops a command that is not renewed)."""
     for _ in range(round(seconds / dt)):
+        if command is not None:
+            robot.command_velocity(command)
         clock.advance(dt)
         robot.step(dt)
 
@@ -99,11 +103,10 @@ def test_latency_delays_motion(kin):
 def test_pd_tracks_constant_velocity(kin):
     robot, clock = make(kin)
     v = np.array([0.001, -0.002, 0.0005, 0.05, -0.1])
-    robot.command_velocity(v)
-    run(robot, clock, 0.5)
+    run(robot, clock, 0.5, dt=0.004, command=v)
     np.testing.assert_allclose(robot.qd_true, v, rtol=0.02)
     s0 = robot.read_state()
-    run(robot, clock, 0.5)
+    run(robot, clock, 0.5, dt=0.004, command=v)
     s1 = robot.read_state()
     np.testing.assert_allclose((s1.q - s0.q) / (s1.t - s0.t), v, rtol=0.02)
 
@@ -177,3 +180,16 @@ def test_deterministic(kin):
             states.append(np.concatenate((robot.q_true, robot.qd_true, robot.read_state().q)))
         finals.append(np.array(states))
     np.testing.assert_array_equal(finals[0], finals[1])
+
+
+def test_io_watchdog_holds_when_commands_stop_arriving(kin):
+    robot, clock = make(kin, latency_ms=0.0)
+    run(robot, clock, 0.2, dt=0.004, command=[0.001, 0, 0, 0, 0])
+    assert robot.qd_true[0] > 0.0009
+    robot.comm_lost = True  # commands are lost on the way; readings stop coming back
+    stale = robot.read_state()
+    run(robot, clock, 0.4, dt=0.004, command=[0.001, 0, 0, 0, 0])
+    assert abs(robot.qd_true[0]) < 1e-6  # the watchdog dropped the command in force
+    assert robot.read_state() is stale
+    robot.comm_lost = False
+    assert robot.read_state().t > stale.t

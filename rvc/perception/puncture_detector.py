@@ -18,7 +18,6 @@ import numpy as np
 import torch
 
 from rvc.perception.puncture_net import NETWORK_HZ, PunctureNet, crop_around
-from rvc.perception.tip_net import for_inference
 from rvc.perception.weights import load_weights
 from rvc.types import Frame
 
@@ -34,13 +33,13 @@ class PunctureReading:
 
 
 class PunctureDetector:
-    def __init__(self, weights: Path | None = None, threshold: float = 0.5, consecutive: int = 1):
+    def __init__(self, weights: Path | None = None, threshold: float = 0.5, consecutive: int = 1,
+                 bf16: bool | None = None):
         if not 0.0 < threshold < 1.0:
             raise ValueError(f"threshold must be in (0, 1), got {threshold!r}")
         if consecutive < 1:
             raise ValueError(f"consecutive must be >= 1, got {consecutive!r}")
-        self.net = load_weights(PunctureNet(), weights or DEFAULT_WEIGHTS)
-        self.net.encoder = for_inference(self.net.encoder)  # BatchNorm folded, channels_last: same outputs, faster
+        self.net = load_weights(PunctureNet(), weights or DEFAULT_WEIGHTS).for_inference(bf16)
         self.threshold, self.consecutive = threshold, consecutive
         self.reset()
 

@@ -23,6 +23,7 @@ from rvc.perception.tip_net import IMAGENET_MEAN, IMAGENET_STD, for_inference
 
 CROP = 224
 HORIZON = 15
+FEATURES = 1024  # per frame: the encoder map averaged over the whole crop and over its centre (the tip)
 SOURCE_HZ, NETWORK_HZ = 30.0, 7.0
 
 
@@ -41,7 +42,7 @@ class PunctureNet(nn.Module):
         super().__init__()
         r = resnet18(weights=None)
         self.encoder = nn.Sequential(r.conv1, r.bn1, r.relu, r.maxpool, r.layer1, r.layer2, r.layer3, r.layer4)
-        self.gru = nn.GRU(512, hidden, batch_first=True)
+        self.gru = nn.GRU(FEATURES, hidden, batch_first=True)
         self.head = nn.Linear(hidden, 1)
         self.decoder = nn.Sequential(  # 7x7x512 -> 224x224x3, training only
             nn.ConvTranspose2d(512, 128, 4, 4), nn.ReLU(inplace=True),
@@ -54,6 +55,20 @@ class PunctureNet(nn.Module):
     def _features(self, frames: torch.Tensor) -> torch.Tensor:
         return self.encoder((frames - self.mean) / self.std)
 
+    @staticmethod
+    def pool(fmap: torch.Tensor) -> torch.Tensor:
+        """(N, 512, 7, 7) encoder map -> (N, FEATURES): its mean over the crop and over the centre
+        3 x 3 cells, where the tip and the puncture site are (a global mean alone dilutes
+        the local change of a puncture 49-fold)."""
+        h, w = fmap.shape[-2:]
+        centre = fmap[..., h // 2 - 1:h // 2 + 2, w // 2 - 1:w // 2 + 2]
+        return torch.cat([fmap.mean((-2, -1)), centre.mean((-2, -1))], 1)
+
+    def sequence_logits(self, pooled: torch.Tensor) -> torch.Tensor:
+        """(B, T, FEATURES) pooled features -> (B, T) puncture logits (the recurrent head)."""
+        seq, _ = self.gru(pooled)
+        return self.head(seq)[..., 0]
+
     def forward(self, clips: torch.Tensor, reconstruct: bool = False, grad_steps: int | None = None):
         """``clips``: (B, T, 3, 224, 224) in [0, 1] -> logits (B, T) [, reconstruction (B, K, 3, 224, 224)].
 
@@ -65,11 +80,10 @@ class PunctureNet(nn.Module):
         with torch.no_grad():
             early = self._features(clips[:, :t - k].flatten(0, 1)) if k < t else None
         fmap = self._features(clips[:, t - k:].flatten(0, 1))
-        pooled = F.adaptive_avg_pool2d(fmap, 1).flatten(1).view(b, k, -1)
+        pooled = self.pool(fmap).view(b, k, -1)
         if early is not None:
-            pooled = torch.cat([F.adaptive_avg_pool2d(early, 1).flatten(1).view(b, t - k, -1), pooled], 1)
-        seq, _ = self.gru(pooled)
-        logits = self.head(seq)[..., 0]
+            pooled = torch.cat([self.pool(early).view(b, t - k, -1), pooled], 1)
+        logits = self.sequence_logits(pooled)
         if not reconstruct:
             return logits
         return logits, self.decoder(fmap).view(b, k, 3, CROP, CROP)
@@ -77,20 +91,27 @@ class PunctureNet(nn.Module):
     @torch.no_grad()
     def step(self, frame: torch.Tensor, hidden: torch.Tensor | None):
         """One 7 Hz step at inference: (B, 3, 224, 224) -> (probability (B,), new hidden)."""
-        feat = F.adaptive_avg_pool2d(self._features(frame), 1).flatten(1)[:, None]
+        feat = self.pool(self._features(frame))[:, None]
         seq, hidden = self.gru(feat, hidden)
         return torch.sigmoid(self.head(seq)[:, 0, 0]), hidden
 
-    def for_inference(self) -> "PunctureNet":
+    def for_inference(self, bf16: bool | None = None) -> "PunctureNet":
         """An inference-only copy for :meth:`step` (issue 3, part 6: the 7 Hz step on a CPU): the
-        encoder's BatchNorms folded into its convolutions, channels_last
-        (:func:`rvc.perception.tip_net.for_inference`); same outputs up to float rounding."""
+        encoder's BatchNorms folded into its convolutions, channels_last, bfloat16 where native
+        (:func:`rvc.perception.tip_net.for_inference`); same outputs up to rounding."""
         net = copy.deepcopy(self).eval()
-        net.encoder = for_inference(net.encoder)
+        net.encoder = for_inference(net.encoder, bf16)
         return net
 
 
-def puncture_loss(logits, labels, recon, clips, recon_weight: float = 1.0) -> torch.Tensor:
-    """Binary cross-entropy on the per-step labels plus the squared reconstruction error."""
-    bce = F.binary_cross_entropy_with_logits(logits, labels.float())
-    return bce + recon_weight * F.mse_loss(recon, clips)
+def step_bce(logits, labels, mask=None) -> torch.Tensor:
+    """Binary cross-entropy on the per-step labels, over the steps ``mask`` keeps (all by default)."""
+    bce = F.binary_cross_entropy_with_logits(logits, labels.float(), reduction="none")
+    if mask is None:
+        return bce.mean()
+    return (bce * mask).sum() / mask.sum().clamp(min=1.0)
+
+
+def puncture_loss(logits, labels, recon, clips, mask=None, recon_weight: float = 1.0) -> torch.Tensor:
+    """The paper's loss: binary cross-entropy on the per-step labels plus the squared reconstruction error."""
+    return step_bce(logits, labels, mask) + recon_weight * F.mse_loss(recon, clips)

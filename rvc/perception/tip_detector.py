@@ -24,10 +24,11 @@ class TipDetector:
     2.35 vs 2.27 px, p95 59 vs 66 px on 300 images tracked from guesses up to 40 px off) at 0.7 of
     its cost, which the 33 ms frame budget needs (issue 3, part 6)."""
 
-    def __init__(self, weights: Path | None = None, roi_px: int = 128, reacquire_below: float = 0.25):
+    def __init__(self, weights: Path | None = None, roi_px: int = 128, reacquire_below: float = 0.25,
+                 bf16: bool | None = None):
         if roi_px % 32:
             raise ValueError(f"roi_px must be a multiple of 32, got {roi_px}")
-        self.net = for_inference(load_weights(TipNet(), weights or DEFAULT_WEIGHTS))
+        self.net = for_inference(load_weights(TipNet(), weights or DEFAULT_WEIGHTS), bf16)
         self.roi_px = roi_px
         self.reacquire_below = reacquire_below
         self.last: TipEstimate | None = None

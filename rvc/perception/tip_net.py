@@ -78,12 +78,32 @@ def image_tensor(image: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float() / 255.0
 
 
-def for_inference(net: nn.Module) -> nn.Module:
+def bf16_supported() -> bool:
+    """Whether this CPU runs bfloat16 convolutions natively (oneDNN on AVX-512 BF16 / AMX):
+    there they take about half the time of float32, elsewhere they are emulated and slower."""
+    return torch.backends.mkldnn.is_available() and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+def for_inference(net: nn.Module, bf16: bool | None = None) -> nn.Module:
     """An inference-only copy of ``net`` (issue 3, part 6: real time on a CPU): every
-    BatchNorm folded into the convolution before it (``torch.fx`` fuse) and the weights
-    in channels_last, the memory order oneDNN's CPU convolutions run fastest in (an image
-    permuted from H x W x 3 already is).  Same weights and outputs up to float rounding."""
-    return fuse(copy.deepcopy(net).eval()).to(memory_format=torch.channels_last)
+    BatchNorm folded into the convolution before it (``torch.fx`` fuse), the weights in
+    channels_last, the memory order oneDNN's CPU convolutions run fastest in (an image
+    permuted from H x W x 3 already is), and in bfloat16 where the CPU has it natively
+    (``bf16`` None: :func:`bf16_supported`).  The copy takes float32 input and returns
+    float32 output; same outputs up to rounding."""
+    fused = fuse(copy.deepcopy(net).eval()).to(memory_format=torch.channels_last)
+    return _Bf16(fused) if (bf16_supported() if bf16 is None else bf16) else fused
+
+
+class _Bf16(nn.Module):
+    """``net`` with bfloat16 weights behind a float32 interface."""
+
+    def __init__(self, net: nn.Module):
+        super().__init__()
+        self.net = net.to(torch.bfloat16)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x.to(torch.bfloat16)).float()
 
 
 def marginal_logits(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -18,10 +18,10 @@ import cv2
 import numpy as np
 import torch
 
-from rvc.perception.tip_net import TipNet, decode, tip_loss
+from rvc.perception.tip_net import TipNet, bf16_supported, decode, tip_loss
 from rvc.perception.weights import load_weights, save_weights
 
-CROP = 192
+CROP = 128  # the run-time tracking crop (rvc.perception.tip_detector)
 
 
 def load_tip_set(folder: Path) -> tuple[list[np.ndarray], np.ndarray]:
@@ -55,9 +55,13 @@ def to_tensor(images: list[np.ndarray]) -> torch.Tensor:
     return torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float() / 255.0
 
 
-def train_tip(train_dir: Path, out: Path, steps: int, batch: int = 12, lr: float = 2e-3, seed: int = 0,
-              log=print, init: Path | None = None) -> dict:
-    """Train from scratch (or continue from the weights ``init``); save to ``out``; return training facts."""
+def train_tip(train_dir: Path, out: Path, steps: int, batch: int = 16, lr: float = 2e-3, seed: int = 0,
+              log=print, init: Path | None = None, crop: int = CROP, bf16: bool | None = None) -> dict:
+    """Train from scratch (or continue from the weights ``init``) on ``crop`` px crops; save to
+    ``out``; return training facts.  ``bf16`` (None: where the CPU has it natively) runs the
+    forward pass under bfloat16 autocast, about 1.7 x faster per step on AMX; the loss and the
+    weights stay float32."""
+    bf16 = bf16_supported() if bf16 is None else bf16
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     images, labels = load_tip_set(train_dir)
@@ -68,10 +72,12 @@ def train_tip(train_dir: Path, out: Path, steps: int, batch: int = 12, lr: float
     net.train()
     for step in range(1, steps + 1):
         idx = rng.integers(0, len(images), batch)
-        pairs = [augment(images[i], labels[i], rng) for i in idx]
+        pairs = [augment(images[i], labels[i], rng, crop) for i in idx]
         x = to_tensor([p[0] for p in pairs])
         uv = torch.from_numpy(np.stack([p[1] for p in pairs]))
-        loss = tip_loss(net(x), uv[:, 0], uv[:, 1])
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            logits = net(x)
+        loss = tip_loss(logits.float(), uv[:, 0], uv[:, 1])
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -81,20 +87,7 @@ def train_tip(train_dir: Path, out: Path, steps: int, batch: int = 12, lr: float
         if step % 200 == 0 and step < steps:  # a checkpoint, so a stopped run still leaves weights
             save_weights(net, out)
     save_weights(net, out)
-    return {"steps": steps, "batch": batch, "lr": lr, "seed": seed, "init": None if init is None else str(init),
+    return {"steps": steps, "batch": batch, "crop": crop, "bf16": bf16, "lr": lr, "seed": seed,
+            "init": None if init is None else str(init),
             "train_images": len(images),
             "train_seconds": round(time.time() - t0, 1)}
-
-
-@torch.no_grad()
-def crop_errors(net: TipNet, images, labels, rng: np.random.Generator, crop: int = CROP) -> np.ndarray:
-    """Pixel errors of the network on crops around (but not centred on) each labelled tip."""
-    net.eval()
-    errs = []
-    for img, uv in zip(images, labels):
-        off = rng.uniform(-crop / 3, crop / 3, 2)
-        x0 = int(np.clip(round(uv[0] - crop / 2 + off[0]), 0, img.shape[1] - crop))
-        y0 = int(np.clip(round(uv[1] - crop / 2 + off[1]), 0, img.shape[0] - crop))
-        d = decode(net(to_tensor([img[y0:y0 + crop, x0:x0 + crop]])))[0]
-        errs.append(np.hypot(d.u + x0 - uv[0], d.v + y0 - uv[1]))
-    return np.array(errs)

@@ -31,6 +31,7 @@ from rvc.control.rcm_trajectory import RcmTrajectoryOptimizer, Trajectory, rcm_e
 from rvc.control.tracker import TrajectoryTracker
 from rvc.interfaces import ContactDetector, Microscope, PunctureDetector, Robot, TipDetector
 from rvc.procedure import navigation as nav
+from rvc.procedure.safety import SafetyLimits, SafetyMonitor
 from rvc.robot.kinematics import SherKinematics
 
 DONE_TOL_M = 3e-6  # the waypoint is reached when the tip is this close and at rest
@@ -42,13 +43,14 @@ class ProcedureLoop:
     def __init__(self, robot: Robot, camera: Microscope, tip: TipDetector, contact: ContactDetector,
                  puncture: PunctureDetector, params: nav.ProcedureParams | None = None,
                  kin: SherKinematics | None = None, optimizer: RcmTrajectoryOptimizer | None = None,
-                 image_size: tuple[int, int] = (640, 480)):
+                 image_size: tuple[int, int] = (640, 480), limits: SafetyLimits | None = None):
         self.robot, self.camera = robot, camera
         self.tip_detector, self.contact_detector, self.puncture_detector = tip, contact, puncture
         self.params = params or nav.ProcedureParams()
         self.kin = kin or SherKinematics()
         self.optimizer = optimizer or RcmTrajectoryOptimizer(n_traj=self.params.n_traj)
         self.tracker = TrajectoryTracker(self.kin)
+        self.safety = SafetyMonitor(self.kin, limits)
         self.image_size = image_size
         self.state = nav.NavState()
         self.plan: Trajectory | None = None
@@ -145,7 +147,17 @@ class ProcedureLoop:
             self._qd_sent = qd
             return qd
         qd, _ = self.tracker.joint_velocities(js.q, plan)
-        self._qd_sent = np.asarray(self.robot.command_velocity(qd), dtype=float)
+        st = self.state
+        verdict = self.safety.check(js.t, js.q, qd, plan=plan, rcm_m=st.rcm_m, last_frame_t=self._last_frame_t,
+                                    contact_xyz=st.contact_xyz, lower_start_z=st.lower_start_z)
+        if verdict.stop is not None:
+            with self._lock:
+                self._stop_motion()
+                if self.state.phase not in (nav.Phase.ABORTED, nav.Phase.ESTOPPED):
+                    self.state, _ = nav.abort(self.state, js.t, verdict.stop)
+                    self.events.append((js.t, "aborted", verdict.stop))
+            return self._qd_sent
+        self._qd_sent = np.asarray(self.robot.command_velocity(verdict.qd), dtype=float)
         return self._qd_sent
 
     def _motion_done(self, q: np.ndarray) -> bool:
@@ -226,6 +238,7 @@ class ProcedureLoop:
         self.plan = None
         self.robot.stop()
         self._qd_sent = np.zeros(5)
+        self.safety.reset()
 
     def _act(self, cmd: nav.Command, frame, crop_px, t_now: float) -> None:
         if cmd.start_contact:

@@ -34,10 +34,12 @@ from rvc.types import JointState
 _BANDWIDTH_PER_OMEGA = math.sqrt(3.0 + math.sqrt(10.0))
 # Tick boundaries are compared with this tolerance (in ticks) against float time.
 _TICK_EPS = 1e-9
+WATCHDOG_S = 0.1  # the robot's own controller holds when no command has arrived for this long (an IO watchdog)
 
 
 class SimSher:
-    """Joint-velocity SHER with latency, PD servo, hard stops and quantised encoders.
+    """Joint-velocity SHER with latency, PD servo, hard stops, quantised encoders and an IO
+    watchdog (no command for ``WATCHDOG_S``: the velocity command in force drops to zero).
 
     The world advances the clock and calls :meth:`step` with the same ``dt``
     (in either order): the robot counts its own ticks from the clock time at
@@ -74,12 +76,20 @@ class SimSher:
         self._t0 = clock.now()
         self._elapsed = 0.0
         self._ticks = 0
+        # faults the world sets (rvc.sim.world): commands and readings lost, an encoder offset
+        self.comm_lost = False
+        self.encoder_offset = np.zeros(5)
+        self._last_reading = JointState(q=self._encoders(), t=clock.now())
+        self._last_command_t = clock.now()
 
     # Robot protocol -----------------------------------------------------
 
     def read_state(self) -> JointState:
-        """Encoder readings (rounded to the encoder resolution) stamped ``clock.now()``."""
-        return JointState(q=self._encoders(), t=self._clock.now())
+        """Encoder readings (rounded to the encoder resolution) stamped ``clock.now()``; while
+        communication is lost, the last reading that came through."""
+        if not self.comm_lost:
+            self._last_reading = JointState(q=self._encoders() + self.encoder_offset, t=self._clock.now())
+        return self._last_reading
 
     def command_velocity(self, qd: np.ndarray) -> np.ndarray:
         """Clip and queue joint velocities; returns a copy of what was sent.
@@ -89,6 +99,9 @@ class SimSher:
         so a joint within half a count of its limit gets zero toward it.  The command takes effect ``latency_ms`` later.
         """
         qd = as_joint_vector(qd, "qd")
+        if self.comm_lost:  # the command never arrives; the sender cannot tell
+            return qd.copy()
+        self._last_command_t = self._clock.now()
         q = self._encoders()
         dead = 0.5 * self._resolution
         up = np.minimum(self._vlim, np.maximum(self._upper - q - dead, 0.0) / self._horizon)
@@ -133,6 +146,9 @@ class SimSher:
         if not math.isfinite(dt) or dt < 0:
             raise ValueError(f"dt must be finite and >= 0, got {dt!r}")
         self._elapsed += dt
+        if self._clock.now() - self._last_command_t > WATCHDOG_S and (np.any(self._v) or self._pending):
+            self._pending.clear()
+            self._v = np.zeros(5)
         target = math.floor(self._elapsed / self._h + _TICK_EPS)
         while self._ticks < target:
             while self._pending and self._pending[0][0] <= self._ticks:

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rvc.config import FaultConfig, Scenario
+from rvc.config import FAULT_KINDS, FaultConfig, Scenario
 from rvc.robot.kinematics import SherKinematics
 from rvc.sim.clock import SimClock
 from rvc.sim.eye import Eye
@@ -61,6 +61,16 @@ class GroundTruth:
             "double_punctured": self.double_punctured,
             "damage": list(self.damage),
         }
+
+
+def _patch(image: np.ndarray, centre, radius_px: float, bright: bool) -> None:
+    """A soft-edged patch over ``centre``: saturated glare of the light pipe, or dark debris/blood."""
+    h, w = image.shape[:2]
+    yy, xx = np.ogrid[:h, :w]
+    r = np.hypot(xx - centre[0], yy - centre[1]) / radius_px
+    alpha = np.clip(1.5 - r, 0.0, 1.0)[..., None]
+    colour = np.array([255.0, 250.0, 240.0]) if bright else np.array([40.0, 12.0, 8.0])
+    image[...] = (image * (1 - alpha) + colour * alpha).astype(np.uint8)
 
 
 class SimCamera:
@@ -109,6 +119,7 @@ class SimWorld:
         self._frame_truth: deque[GroundTruth] = deque(maxlen=512)
         self._next_frame_t = 0.0
         self._fault_rng = np.random.default_rng([scenario.seed, 0xFA])
+        self.faults: list[FaultConfig] = list(scenario.faults)  # the scenario's, and any injected while running
         self._breath_dir = np.array([0.15, 0.1, 1.0]) / np.linalg.norm([0.15, 0.1, 1.0])
         self._update_tissue()
         if render:
@@ -131,17 +142,33 @@ class SimWorld:
             h = min(1.0 / TISSUE_HZ, end - self.clock.now())
             if self.renderer is not None:
                 h = min(h, max(self._next_frame_t - self.clock.now(), 1e-9))
+            self._robot_faults(self.clock.now())
             self.robot.step(h)
             self.clock.advance(h)
             self._update_tissue()
             if self.renderer is not None and self.clock.now() >= self._next_frame_t - 1e-9:
                 self._capture()
 
+    def inject(self, kind: str, duration_s: float, value: float = 0.0) -> FaultConfig:
+        """Start a fault now (the fault campaign injects them as a procedure reaches a phase)."""
+        fault = FaultConfig(kind=kind, at_s=self.clock.now(), duration_s=duration_s, value=value)
+        if kind not in FAULT_KINDS:
+            raise ValueError(f"unknown fault kind {kind!r}; expected one of {', '.join(FAULT_KINDS)}")
+        self.faults.append(fault)
+        return fault
+
     def eye_offset(self, t: float | None = None) -> np.ndarray:
-        """Breathing displacement of the eye (PHYSICS.md: cyclic, mostly vertical)."""
+        """Breathing displacement of the eye (PHYSICS.md: cyclic, mostly vertical); a
+        ``breathing`` fault adds its amplitude while it lasts."""
         m = self.scenario.motion
         t = self.clock.now() if t is None else t
-        return m.breathing_amplitude_um * 1e-6 * np.sin(2 * np.pi * m.breathing_hz * t) * self._breath_dir
+        amp = m.breathing_amplitude_um + sum(f.value for f in self._active_faults(t) if f.kind == "breathing")
+        return amp * 1e-6 * np.sin(2 * np.pi * m.breathing_hz * t) * self._breath_dir
+
+    def _robot_faults(self, t: float) -> None:
+        kinds = self._active_faults(t)
+        self.robot.comm_lost = any(f.kind == "comm_loss" for f in kinds)
+        self.robot.encoder_offset[0] = sum(f.value for f in kinds if f.kind == "encoder_glitch") * 1e-6
 
     def _update_tissue(self):
         pose = self.kin.tip_pose(self.robot.q_true)
@@ -150,7 +177,7 @@ class SimWorld:
 
     # ---------------------------------------------------------------- camera
     def _active_faults(self, t: float) -> list[FaultConfig]:
-        return [f for f in self.scenario.faults if f.at_s <= t and (f.duration_s == 0 or t < f.at_s + f.duration_s)]
+        return [f for f in self.faults if f.at_s <= t and (f.duration_s == 0 or t < f.at_s + f.duration_s)]
 
     def _camera_at(self, t: float, faults) -> CameraState:
         cam = self._camera0
@@ -179,7 +206,11 @@ class SimWorld:
         if drop > 0 and self._fault_rng.uniform() < drop:
             return
         image = self.renderer.render(self.render_scene(t), self.camera_state)
-        self.camera.push(Frame(image=image, t=t))
+        for f in faults:
+            if f.kind in ("tip_occlusion", "glare") and f.value > 0:
+                _patch(image, project(self.camera_state, self.tissue.state.tip[None])[0], f.value, f.kind == "glare")
+        extra = sum(f.value for f in faults if f.kind == "latency_spike") * 1e-3
+        self.camera.push(Frame(image=image, t=t), extra_latency_s=extra)
 
     def needle_centerline(self) -> tuple[np.ndarray, np.ndarray]:
         """True needle centreline (tip first, deflection applied) and outer diameters."""
