@@ -68,14 +68,16 @@ def _bench(args) -> int:
 
 def _bench_perception(frames, threads: int) -> dict:
     """Perception per 30 Hz frame on rendered frames of a lowering needle (issue 3, part 6): tip
-    tracking, the NCC contact update, and the puncture network's step at its 7 Hz share of the frames."""
+    tracking, the NCC contact update, the retina's image motion (goal re-registration), and the
+    puncture network's step at its 7 Hz share of the frames."""
     import torch
 
     from rvc.perception.contact import NccContactDetector
     from rvc.perception.puncture_detector import DEFAULT_WEIGHTS as PUNCTURE_WEIGHTS
     from rvc.perception.puncture_net import NETWORK_HZ, SOURCE_HZ, PunctureNet, crop_around
+    from rvc.perception.retina_motion import RetinaMotion
     from rvc.perception.tip_detector import TipDetector
-    from rvc.perception.tip_net import image_tensor
+    from rvc.perception.tip_net import bf16_supported, image_tensor
     from rvc.perception.weights import load_weights
     from rvc.types import Frame
 
@@ -85,29 +87,34 @@ def _bench_perception(frames, threads: int) -> dict:
     ncc = NccContactDetector(card.get("gamma", 0.18), card.get("template_px", 48), card.get("roi_px", 128))
     shipped = PUNCTURE_WEIGHTS.is_file()
     puncture = (load_weights(PunctureNet(), PUNCTURE_WEIGHTS) if shipped else PunctureNet().eval()).for_inference()
-    ms = {"tip": [], "ncc": [], "puncture": []}
+    ms = {"tip": [], "ncc": [], "retina": [], "puncture": []}
     around, hidden = frames[0][1], None
     ncc.start(frames[0][0], around)
+    retina = RetinaMotion(frames[0][0])
     for k, (image, _) in enumerate(frames):
         t0 = time.perf_counter()
         est = tip.track(Frame(image=image, t=k / SOURCE_HZ), around)
         t1 = time.perf_counter()
         ncc.update(image, (est.u, est.v))
         t2 = time.perf_counter()
-        _, hidden = puncture.step(image_tensor(crop_around(image, (est.u, est.v))), hidden)
+        retina.shift(image)
         t3 = time.perf_counter()
-        for name, dt in (("tip", t1 - t0), ("ncc", t2 - t1), ("puncture", t3 - t2)):
+        _, hidden = puncture.step(image_tensor(crop_around(image, (est.u, est.v))), hidden)
+        t4 = time.perf_counter()
+        for name, dt in (("tip", t1 - t0), ("ncc", t2 - t1), ("retina", t3 - t2), ("puncture", t4 - t3)):
             ms[name].append(dt * 1e3)
         around = (est.u, est.v)
     med = {f"{k}_ms": float(np.median(v)) for k, v in ms.items()}
     share = NETWORK_HZ / SOURCE_HZ
-    frame_ms = med["tip_ms"] + med["ncc_ms"] + share * med["puncture_ms"]
+    frame_ms = med["tip_ms"] + med["ncc_ms"] + med["retina_ms"] + share * med["puncture_ms"]
     out = {**med, "puncture_share": share, "frame_ms": frame_ms, "budget_ms": 1e3 / SOURCE_HZ,
            "ratio_to_budget": frame_ms / (1e3 / SOURCE_HZ), "frames": len(frames), "torch_threads": torch.get_num_threads(),
+           "bf16": bf16_supported(),
            "puncture_weights": str(PUNCTURE_WEIGHTS) if shipped else "random init (no shipped weights: timing only)"}
-    print(f"perception: tip {med['tip_ms']:.1f} ms + NCC {med['ncc_ms']:.2f} ms + puncture {med['puncture_ms']:.1f} ms "
+    print(f"perception: tip {med['tip_ms']:.1f} ms + NCC {med['ncc_ms']:.2f} ms + retina motion {med['retina_ms']:.2f} ms"
+          f" + puncture {med['puncture_ms']:.1f} ms "
           f"x 7/30 = {frame_ms:.1f} ms per frame ({out['ratio_to_budget']:.2f} of the 33 ms budget; "
-          f"{len(frames)} frames, {out['torch_threads']} torch threads"
+          f"{len(frames)} frames, {out['torch_threads']} torch threads, {'bfloat16' if out['bf16'] else 'float32'}"
           f"{'' if shipped else ', puncture net random init: no ' + str(PUNCTURE_WEIGHTS.name) + ' yet'})")
     return out
 

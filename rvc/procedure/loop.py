@@ -30,6 +30,7 @@ import numpy as np
 from rvc.control.rcm_trajectory import RcmTrajectoryOptimizer, Trajectory, rcm_error_m, rcm_goal_rotation
 from rvc.control.tracker import TrajectoryTracker
 from rvc.interfaces import ContactDetector, Microscope, PunctureDetector, Robot, TipDetector
+from rvc.perception.retina_motion import RetinaMotion
 from rvc.procedure import navigation as nav
 from rvc.procedure.safety import SafetyLimits, SafetyMonitor
 from rvc.robot.kinematics import SherKinematics
@@ -37,6 +38,7 @@ from rvc.robot.kinematics import SherKinematics
 DONE_TOL_M = 3e-6  # the waypoint is reached when the tip is this close and at rest
 REST_SPEED_M_S = 30e-6
 MIN_MOVE_S = 0.15
+MIN_RETINA_RESPONSE = 0.2  # phase-correlation peak below which the retina's shift is not trusted
 
 
 class ProcedureLoop:
@@ -67,6 +69,8 @@ class ProcedureLoop:
         self._ncc = None
         self._puncture = None
         self._solve_ms: float | None = None
+        self._retina: RetinaMotion | None = None  # reference: the frame at Start
+        self._goal_shift = (0.0, 0.0)
         self._read()
 
     # ------------------------------------------------------------ operator API
@@ -214,13 +218,14 @@ class ProcedureLoop:
         self._ncc = self.contact_detector.update(frame.image, crop_px) if (
             self.state.contact_armed and phase in (nav.Phase.ALIGN, nav.Phase.LOWER)) else None
         self._puncture = self.puncture_detector.update(frame, crop_px) if phase is nav.Phase.INSERT else None
+        self._track_retina(frame, request)
         q_frame = self._q_at(frame.t)
         pose_frame = self.kin.tip_pose(q_frame)
         obs = nav.Observation(
             t=frame.t, tip_xyz=pose_frame.translation.copy(), tip_axis=pose_frame.rotation[:, 2].copy(), tip=tip,
             contact=bool(self._ncc is not None and self._ncc.contact),
             puncture=bool(self._puncture is not None and self._puncture.punctured),
-            motion_done=self._motion_done(js.q), request=request)
+            motion_done=self._motion_done(js.q), request=request, goal_shift_px=self._goal_shift)
         self.state, cmd = nav.step(self.state, obs, p)
         self._solve_ms = None
         try:
@@ -233,6 +238,19 @@ class ProcedureLoop:
         record = self._record(frame.t, js, tip)
         self.records.append(record)
         return record
+
+    def _track_retina(self, frame, request: str | None) -> None:
+        """Goal re-registration: the retina's image motion since the frame at Start
+        (a weak phase-correlation peak keeps the last good shift)."""
+        phase = self.state.phase
+        if request == "start" and phase is nav.Phase.READY:
+            self._retina, self._goal_shift = RetinaMotion(frame.image), (0.0, 0.0)
+        elif phase in (nav.Phase.IDLE, nav.Phase.READY):
+            self._retina, self._goal_shift = None, (0.0, 0.0)
+        elif self._retina is not None:
+            shift = self._retina.shift(frame.image)
+            if shift.response >= MIN_RETINA_RESPONSE:
+                self._goal_shift = (shift.dx, shift.dy)
 
     def _stop_motion(self) -> None:
         self.plan = None
@@ -259,7 +277,8 @@ class ProcedureLoop:
         st = self.state
         pose = self.kin.tip_pose(js.q)
         rcm = None if st.rcm_m is None else rcm_error_m(pose.translation, pose.rotation, st.rcm_m)
-        err = None if st.goal_px is None else float(np.hypot(st.goal_px[0] - tip.u, st.goal_px[1] - tip.v))
+        goal = None if st.goal_px is None else (st.goal_px[0] + self._goal_shift[0], st.goal_px[1] + self._goal_shift[1])
+        err = None if goal is None else float(np.hypot(goal[0] - tip.u, goal[1] - tip.v))
         return {
             "t": t,
             "phase": st.phase.value,
@@ -267,7 +286,8 @@ class ProcedureLoop:
             "message": st.message,
             "tip_px": [tip.u, tip.v],
             "tip_confidence": tip.confidence,
-            "goal_px": None if st.goal_px is None else list(st.goal_px),
+            "goal_px": None if goal is None else list(goal),  # as clicked, moved with the retina since Start
+            "goal_shift_px": list(self._goal_shift),
             "pixel_error": err,
             "jacobian": st.servo.J.ravel().tolist(),
             "broyden_updates": st.servo.updates,

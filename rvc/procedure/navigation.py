@@ -94,6 +94,7 @@ class Observation:
     puncture: bool = False  # puncture detector fired on this frame
     motion_done: bool = True  # the tracker has reached the current waypoint and is at rest
     request: str | None = None  # operator: start, stop, estop, retract, reset
+    goal_shift_px: tuple[float, float] = (0.0, 0.0)  # image motion of the retina since Start (the goal moves with it)
 
 
 @dataclass(frozen=True)
@@ -162,6 +163,11 @@ def _enter(state: NavState, phase: Phase, t: float, event: str | None = None, **
 def abort(state: NavState, t: float, why: str) -> tuple[NavState, Command]:
     """Stop and hold, saying why (a safe, explained stop)."""
     return _enter(state, Phase.ABORTED, t, "aborted", message=why, waypoint=None), Command("stop")
+
+
+def current_goal(state: NavState, obs: Observation) -> np.ndarray:
+    """The clicked goal pixel moved with the retina's image motion since Start (breathing, a bumped microscope)."""
+    return np.asarray(state.goal_px, float) + np.asarray(obs.goal_shift_px, float)
 
 
 def _tip_px(obs: Observation, params: ProcedureParams) -> np.ndarray | None:
@@ -236,7 +242,7 @@ def _align(state: NavState, obs: Observation, params: ProcedureParams):
     if stop:
         return stop
     state = dataclasses.replace(state, tip_seen_t=obs.t, message="", servo=observe(state.servo, obs.tip_xyz, px, params.servo))
-    goal = np.array(state.goal_px)
+    goal = current_goal(state, obs)
     if params.mpc and not obs.motion_done and np.linalg.norm(goal - px) > 3 * params.alpha_px:
         return _servo_move(state, obs, px, params)
     state, median = _settled_px(state, obs, px, params)
@@ -254,7 +260,7 @@ def _align(state: NavState, obs: Observation, params: ProcedureParams):
 
 def _servo_move(state: NavState, obs: Observation, tip_px: np.ndarray, params: ProcedureParams):
     """XY waypoint p + [J^-1 (i_goal - i_tt), 0] (paper eq. visual_servoing)."""
-    dp = servo_step(state.servo, state.goal_px, tip_px, params.servo, params.max_align_step_m)
+    dp = servo_step(state.servo, current_goal(state, obs), tip_px, params.servo, params.max_align_step_m)
     return _move(state, obs.tip_xyz + np.array([dp[0], dp[1], 0.0]), params.align_speed_m_s)
 
 
@@ -282,7 +288,7 @@ def _lower(state: NavState, obs: Observation, params: ProcedureParams):
         state, median = _settled_px(state, obs, px, params)
     if median is None:
         return state, Command()
-    if np.linalg.norm(np.array(state.goal_px) - median) > params.alpha_px:
+    if np.linalg.norm(current_goal(state, obs) - median) > params.alpha_px:
         state = _enter(state, Phase.ALIGN, obs.t, "drift", servo=restart_reference(state.servo))
         return _servo_move(state, obs, median, params)
     if not params.mpc:
