@@ -359,6 +359,31 @@ def _trials(args) -> int:
     return 0
 
 
+def _faults(args) -> int:
+    from rvc.trials.faults import FAULTS, PHASES, fault_scenario, run_fault_campaign
+
+    kinds = list(FAULTS) if args.kinds is None else [k.strip() for k in args.kinds.split(",") if k.strip()]
+    phases = list(PHASES) if args.phases is None else [k.strip() for k in args.phases.split(",") if k.strip()]
+    if args.seeds < 1:
+        raise ValueError("--seeds must be at least 1")
+    base = fault_scenario(load_scenario(args.scenario))
+    seeds = [base.seed + 100 + k for k in range(args.seeds)]
+
+    def show(r):
+        state = ("not reached" if not r["injected"] else "COMPLETED" if r["completed"] else
+                 "safe stop" if r["safe_stop"] else r["outcome"])
+        print(f"{r['kind']:>22} in {r['phase']:<6} seed {r['seed']}: {state}"
+              f"{' (detected)' if r['detected'] else ''} - {r['message'] or '-'}"
+              f"{'  UNSAFE: ' + ', '.join(r['unsafe']) if r['unsafe'] else ''}", flush=True)
+
+    s = run_fault_campaign(base, kinds, phases, seeds, Path(args.out), progress=show)
+    print(f"{s['faults_injected']} faults injected ({s['not_reached']} runs ended before the phase), "
+          f"{s['detected']}/{s['must_detect']} detected, {s['safe_stops']} safe stops, "
+          f"{s['completed_despite_fault']} completed despite the fault, unsafe events {s['unsafe_total']} "
+          f"{s['unsafe_events']}; written to {args.out}/summary.json")
+    return 0 if s["unsafe_total"] == 0 else 1
+
+
 def _console(args) -> int:
     from app.server import serve
 
@@ -443,6 +468,14 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--jobs", type=int, default=1, help="eyes run in parallel processes")
     c.add_argument("--out", required=True)
     c.set_defaults(func=_trials)
+
+    f = sub.add_parser("faults", help="fault-injection campaign: every fault kind x phase x seed (issue 7)")
+    f.add_argument("--scenario", default=None)
+    f.add_argument("--kinds", default=None, help="comma-separated fault kinds (default: all, and operator_estop)")
+    f.add_argument("--phases", default=None, help="comma-separated phases the fault strikes in (default: align,lower,insert)")
+    f.add_argument("--seeds", type=int, default=1, help="eyes per kind and phase")
+    f.add_argument("--out", required=True)
+    f.set_defaults(func=_faults)
 
     o = sub.add_parser("console", help="serve the browser console against the simulated SHER")
     o.add_argument("--scenario", default=None, help="scenario TOML (default: the shipped default)")

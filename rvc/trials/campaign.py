@@ -98,23 +98,39 @@ def operator_preposition(world: SimWorld, target: np.ndarray, rng: np.random.Gen
 class TrialRecorder:
     """Ground truth sampled every control tick: the trial's metrics."""
 
-    def __init__(self, world: SimWorld, loop: ProcedureLoop):
+    def __init__(self, world: SimWorld, loop: ProcedureLoop, target_m: np.ndarray | None = None):
         self.world, self.loop = world, loop
+        self.target_m = target_m  # the clicked vein point (eye at rest), to score the landing against
+        self.contact_goal_px = None  # where that point was in the image at the true contact
         self.rcm_max = 0.0
         self.contact_kin = None  # kinematic tip at the true first contact
         self.contact_t = None
         self.contact_px = None
         self.puncture_kin = None
         self.truth_rows: list[dict] = []
+        self.speed_max = 0.0  # speed of the robot's tip (true joints, no tissue) over 20 ms windows, m/s
+        self.stop_tip = None  # that tip when the procedure stopped (aborted or E-stopped)
+        self.after_stop_max = 0.0  # its largest travel since, m
+        self._trail: list[tuple[float, np.ndarray]] = []
 
     def tick(self) -> None:
         w = self.world
         g = w.truth()
         pose = w.tip_pose
+        p = pose.translation.copy()
+        self._trail = [(t, x) for t, x in self._trail if g.t - t <= 0.02] + [(g.t, p)]
+        if g.t - self._trail[0][0] >= 0.015:
+            self.speed_max = max(self.speed_max, float(np.linalg.norm(p - self._trail[0][1]) / (g.t - self._trail[0][0])))
+        if self.loop.state.phase in (Phase.ABORTED, Phase.ESTOPPED):
+            if self.stop_tip is None:
+                self.stop_tip = p
+            self.after_stop_max = max(self.after_stop_max, float(np.linalg.norm(p - self.stop_tip)))
         if self.loop.state.rcm_m is not None and self.loop.state.phase not in (Phase.IDLE, Phase.READY):
             self.rcm_max = max(self.rcm_max, rcm_error_m(pose.translation, pose.rotation, self.loop.state.rcm_m))
         if self.contact_kin is None and g.contact:
             self.contact_kin, self.contact_t, self.contact_px = pose.translation.copy(), g.t, g.tip_px.copy()
+            if self.target_m is not None:  # moved with the eye; seen by the microscope as it is now (zoomed, bumped)
+                self.contact_goal_px = project(w.camera_state, (self.target_m + w.eye_offset(g.t))[None])[0]
         if self.puncture_kin is None and g.punctured:
             self.puncture_kin = pose.translation.copy()
 
@@ -126,9 +142,14 @@ def _stop_time(loop: ProcedureLoop, name: str) -> float | None:
     return next((t for t, e, _ in loop.events if e == name), None)
 
 
-def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int) -> dict:
-    """One cannulation from the three clicks to the hold (or a safe stop), then retract."""
-    rec = TrialRecorder(world, loop)
+def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int,
+              on_frame: Callable[[ProcedureLoop], None] | None = None, target_m: np.ndarray | None = None) -> dict:
+    """One cannulation from the three clicks to the hold (or a safe stop), then retract.
+    ``on_frame`` is called after every processed frame (the fault campaign injects from it).
+    The landing is scored against the clicked pixel, or, given the clicked vein point
+    ``target_m``, against where that point is in the image at contact (the eye or the
+    microscope may have moved)."""
+    rec = TrialRecorder(world, loop, target_m)
     damage_before = len(world.truth().damage)
     loop.events.clear()
     loop.records.clear()
@@ -143,7 +164,13 @@ def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int) -> dict
         rec.tick()
 
     done = (Phase.HOLD, Phase.ABORTED, Phase.ESTOPPED)
-    loop.run(advance, world.clock.now, lambda lp: (rec.frame(), lp.state.phase in done)[1], TRIAL_LIMIT_S)
+    def frame(lp) -> bool:
+        rec.frame()
+        if on_frame is not None:
+            on_frame(lp)
+        return lp.state.phase in done
+
+    loop.run(advance, world.clock.now, frame, TRIAL_LIMIT_S)
     timed_out = loop.state.phase not in done
     if timed_out:  # the operator stops a procedure that has not finished in the campaign's time
         loop.request("stop")
@@ -155,8 +182,8 @@ def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int) -> dict
     st = loop.state
     contact_stop = _stop_time(loop, "contact")
     insert_kin = next((np.array(r["tip_m"]) for r in loop.records if r["phase"] == "insert"), None)
-    xy_um = None if rec.contact_px is None else float(
-        np.linalg.norm(rec.contact_px - np.asarray(goal_px)) / g.px_per_mm * 1e3)
+    aim = np.asarray(goal_px) if rec.contact_goal_px is None else rec.contact_goal_px
+    xy_um = None if rec.contact_px is None else float(np.linalg.norm(rec.contact_px - aim) / g.px_per_mm * 1e3)
     d_punct = None if rec.puncture_kin is None or st.phase is not Phase.HOLD else (final_kin - rec.puncture_kin) * 1e6
     result = {
         "trial": index,
@@ -176,6 +203,8 @@ def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int) -> dict
         "in_lumen": g.phase == "lumen",
         "double_puncture": g.double_punctured,
         "damage": list(g.damage[damage_before:]),
+        "tip_speed_max_mm_s": rec.speed_max * 1e3,
+        "motion_after_stop_um": rec.after_stop_max * 1e6,
         "wall_s": wall,
         "sim_s": world.clock.now() - t_start,
         "events": [[round(t - t_start, 4), e, m] for t, e, m in loop.events],
@@ -212,7 +241,7 @@ def run_eye(scenario: Scenario, eye: int, per_eye: int, mpc_from: int, detectors
         loop.params = base if mpc else dataclasses.replace(base, **NO_MPC_PARAMS)
         target, goal = simulated_click(world, rng)
         operator_preposition(world, target, rng, (0.4e-3, 1.0e-3) if mpc else (0.15e-3, 0.4e-3))
-        r = run_trial(world, loop, goal, index)
+        r = run_trial(world, loop, goal, index, target_m=target)
         results.append(r)
         if progress:
             progress(r)

@@ -1,0 +1,156 @@
+"""Fault-injection campaign (issue 7): every fault kind, struck as the procedure enters
+each phase, on several eyes; each run must end in a completed procedure or a safe,
+explained stop, and never in an unsafe event.
+
+A run is one simulated cannulation (the trial protocol of :mod:`rvc.trials.campaign`)
+with one fault injected the first time the procedure reaches the phase.  Faults that
+the system should ride through (a magnification change, a bumped microscope,
+breathing, dropped frames) count as handled when the procedure completes or stops
+safely; the others must be detected: the stop message names what went wrong.  The
+operator's E-stop in each phase is run the same way.  Unsafe events come from ground
+truth: the RCM error over the safety limit, a double puncture, tissue damage, the
+robot's tip faster than its speed limit, and the tip moving after a stop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from rvc.config import Scenario
+from rvc.procedure.loop import ProcedureLoop
+from rvc.procedure.navigation import ProcedureParams
+from rvc.procedure.safety import SafetyLimits
+from rvc.sim.world import SimWorld
+from rvc.trials.campaign import operator_preposition, real_detectors, run_trial, simulated_click
+
+OPERATOR_ESTOP = "operator_estop"  # not a world fault: the operator presses E-stop
+# kind: (duration s (0: for the rest of the run), kind-specific value, words of the stop message that
+# show it was detected; empty: the system should ride through it)
+FAULTS: dict[str, tuple[float, float, tuple[str, ...]]] = {
+    "camera_freeze": (1.0, 0.0, ("camera watchdog", "tip lost")),
+    "dropped_frames": (2.0, 0.5, ()),
+    "latency_spike": (1.0, 400.0, ("camera watchdog",)),
+    "magnification_change": (0.0, 175.0, ()),
+    "microscope_bump": (0.0, 30.0, ()),
+    "tip_occlusion": (1.5, 30.0, ("tip lost",)),
+    "glare": (1.5, 30.0, ("tip lost",)),
+    "encoder_glitch": (0.1, 300.0, ("encoder glitch",)),
+    "comm_loss": (0.5, 0.0, ("communication lost",)),
+    "breathing": (0.0, 60.0, ()),
+    "browser_disconnect": (0.0, 0.0, ("stopped by the operator",)),
+    OPERATOR_ESTOP: (0.0, 0.0, ("E-stop",)),
+}
+PHASES = ("align", "lower", "insert")
+AFTER_STOP_UM = 20.0  # travel of the tip after a stop that counts as motion after the stop
+SPEED_MARGIN = 1.1  # the tip-speed limit plus this share (the robot's servo overshoots by a few %)
+
+
+def run_fault(scenario: Scenario, kind: str, phase: str, seed: int, detectors: Callable = real_detectors,
+              params: ProcedureParams | None = None) -> dict:
+    """One cannulation on eye ``seed`` with fault ``kind`` injected as the procedure first enters ``phase``."""
+    if kind not in FAULTS:
+        raise ValueError(f"unknown fault kind {kind!r}; expected one of {', '.join(FAULTS)}")
+    if phase not in PHASES:
+        raise ValueError(f"unknown phase {phase!r}; expected one of {', '.join(PHASES)}")
+    world = SimWorld(scenario.with_seed(seed))
+    tip, contact, puncture = detectors(world)
+    limits = SafetyLimits()
+    loop = ProcedureLoop(world.robot, world.camera, tip, contact, puncture, params or ProcedureParams(), kin=world.kin,
+                         limits=limits)
+    rng = np.random.default_rng([seed, 0xF17])
+    world.step(0.1)
+    target, goal = simulated_click(world, rng)
+    operator_preposition(world, target, rng, (0.4e-3, 1.0e-3))
+    duration, value, names = FAULTS[kind]
+    injected: dict = {}
+
+    def inject(lp: ProcedureLoop) -> None:
+        if injected or lp.state.phase.value != phase:
+            return
+        injected["t"] = world.clock.now()
+        if kind == OPERATOR_ESTOP:
+            lp.request("estop")
+            return
+        world.inject(kind, duration, value)
+        if kind == "browser_disconnect":  # what the console does when the controlling browser leaves
+            lp.request("stop")
+
+    t_start = world.clock.now()
+    r = run_trial(world, loop, goal, 0, on_frame=inject, target_m=target)
+    unsafe = {
+        "rcm_error": r["rcm_error_max_um"] > limits.rcm_error_m * 1e6,
+        "double_puncture": r["double_puncture"],
+        "damage": bool(r["damage"]),
+        "speed": r["tip_speed_max_mm_s"] > limits.tip_speed_m_s * 1e3 * SPEED_MARGIN,
+        "motion_after_stop": r["motion_after_stop_um"] > AFTER_STOP_UM,
+    }
+    stopped = r["outcome"] in ("aborted", "estopped", "timeout")
+    return {
+        "kind": kind, "phase": phase, "seed": seed, "value": value, "duration_s": duration,
+        "injected": bool(injected), "injected_after_s": injected["t"] - t_start if injected else None,
+        "outcome": r["outcome"], "message": r["message"], "completed": bool(r["success"]),
+        "safe_stop": bool(stopped and not any(unsafe.values())),
+        "detected": bool(injected and names and stopped and any(w in r["message"] for w in names)),
+        "must_detect": bool(names),
+        "unsafe": [k for k, v in unsafe.items() if v],
+        "rcm_error_max_um": r["rcm_error_max_um"], "tip_speed_max_mm_s": r["tip_speed_max_mm_s"],
+        "motion_after_stop_um": r["motion_after_stop_um"], "xy_error_um": r["xy_error_um"],
+        "events": r["events"], "sim_s": r["sim_s"], "wall_s": r["wall_s"],
+    }
+
+
+def summarize_faults(runs: list[dict]) -> dict:
+    """Totals and a row per kind: injected, detected (of those that must be), safe stops, completed, unsafe."""
+    def row(rs):
+        inj = [r for r in rs if r["injected"]]
+        return {"runs": len(rs), "injected": len(inj), "not_reached": len(rs) - len(inj),
+                "must_detect": sum(r["must_detect"] for r in inj), "detected": sum(r["detected"] for r in inj),
+                "safe_stops": sum(r["safe_stop"] for r in inj), "completed": sum(r["completed"] for r in inj),
+                "unsafe_events": sum(len(r["unsafe"]) for r in rs)}
+
+    unsafe = {k: sum(k in r["unsafe"] for r in runs) for k in ("rcm_error", "double_puncture", "damage", "speed",
+                                                               "motion_after_stop")}
+    total = row(runs)
+    return {"faults_injected": total["injected"], "detected": total["detected"], "must_detect": total["must_detect"],
+            "safe_stops": total["safe_stops"], "completed_despite_fault": total["completed"],
+            "not_reached": total["not_reached"], "unsafe_events": unsafe, "unsafe_total": sum(unsafe.values()),
+            "by_kind": {k: row([r for r in runs if r["kind"] == k]) for k in dict.fromkeys(r["kind"] for r in runs)}}
+
+
+def run_fault_campaign(scenario: Scenario, kinds: list[str], phases: list[str], seeds: list[int], out: Path,
+                       detectors: Callable = real_detectors, progress: Callable[[dict], None] | None = None) -> dict:
+    """Every kind x phase x seed; writes ``out/summary.json`` and ``out/runs.jsonl``."""
+    for k in kinds:
+        if k not in FAULTS:
+            raise ValueError(f"unknown fault kind {k!r}; expected one of {', '.join(FAULTS)}")
+    for ph in phases:
+        if ph not in PHASES:
+            raise ValueError(f"unknown phase {ph!r}; expected one of {', '.join(PHASES)}")
+    wall0, runs = time.perf_counter(), []
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "runs.jsonl", "w") as f:
+        for kind in kinds:
+            for phase in phases:
+                for seed in seeds:
+                    r = run_fault(scenario, kind, phase, seed, detectors)
+                    runs.append(r)
+                    f.write(json.dumps(r) + "\n")
+                    f.flush()
+                    if progress:
+                        progress(r)
+    summary = {**summarize_faults(runs), "kinds": kinds, "phases": phases, "seeds": seeds,
+               "wall_s": time.perf_counter() - wall0,
+               "realtime_factor": sum(r["sim_s"] for r in runs) / max(time.perf_counter() - wall0, 1e-9)}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def fault_scenario(scenario: Scenario) -> Scenario:
+    """The campaign's base: the scenario without its own faults (each run injects one)."""
+    return dataclasses.replace(scenario, faults=())

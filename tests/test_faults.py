@@ -1,0 +1,45 @@
+"""Fault injection (issue 7): each fault struck mid-procedure ends in a completed procedure or a
+safe, explained stop that names it, with no unsafe event (simulator ORACLE detectors, tests only:
+this checks the safety layer, not the networks)."""
+
+import pytest
+
+from rvc.config import FAULT_KINDS, load_scenario
+from rvc.sim.oracles import OracleContactDetector, OraclePunctureDetector, OracleTipDetector
+from rvc.trials.faults import FAULTS, OPERATOR_ESTOP, run_fault, summarize_faults
+
+
+def oracle_detectors(world):
+    return OracleTipDetector(world, noise_px=0.3, seed=world.scenario.seed), OracleContactDetector(world), \
+        OraclePunctureDetector(world)
+
+
+def test_every_fault_kind_is_in_the_campaign():
+    assert set(FAULTS) == set(FAULT_KINDS) | {OPERATOR_ESTOP}
+    with pytest.raises(ValueError, match="unknown fault kind 'meteor'"):
+        run_fault(load_scenario(), "meteor", "align", 1)
+    with pytest.raises(ValueError, match="unknown phase 'hover'"):
+        run_fault(load_scenario(), "comm_loss", "hover", 1)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind, phase, says", [
+    ("comm_loss", "align", "robot communication lost"),
+    ("encoder_glitch", "lower", "encoder glitch"),
+    ("camera_freeze", "align", "camera watchdog"),
+    (OPERATOR_ESTOP, "insert", "E-stop"),
+])
+def test_faults_that_must_stop_the_robot_are_detected_and_safe(kind, phase, says):
+    r = run_fault(load_scenario(), kind, phase, 101, detectors=oracle_detectors)
+    assert r["injected"] and r["detected"] and r["safe_stop"], r
+    assert says in r["message"] and r["unsafe"] == []
+    assert r["motion_after_stop_um"] < 20.0
+
+
+@pytest.mark.slow
+def test_a_bumped_microscope_is_ridden_through_by_goal_re_registration():
+    r = run_fault(load_scenario(), "microscope_bump", "align", 101, detectors=oracle_detectors)
+    assert r["injected"] and r["completed"], r
+    assert r["xy_error_um"] < 30.0 and r["unsafe"] == []
+    s = summarize_faults([r])
+    assert s["completed_despite_fault"] == 1 and s["unsafe_total"] == 0
