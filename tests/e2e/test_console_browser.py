@@ -226,3 +226,39 @@ def _wait_state(ctrl, cond, timeout_s: float):
         if cond(s):
             return s
     raise AssertionError(f"timed out: phase {ctrl.snapshot().phase}, {ctrl.snapshot().message}")
+
+
+def test_estop_in_the_browser_zeroes_the_command_at_once(console, browser):
+    """Issue 7: the E-stop from the UI; its latency from the click to zero commanded velocity is
+    printed (and written to out/console_e2e/estop_latency.json), bounded loosely here."""
+    import json
+
+    from rvc.procedure.navigation import Phase
+
+    ctrl = console.controller
+    robot = ctrl.world.robot
+    stopped_at: list[float] = []
+    stop = robot.stop
+    robot.stop = lambda: (stopped_at.append(time.time() * 1e3), stop())[1]  # epoch ms, the browser's clock too
+    page, client = _open(browser, console)
+    _click_pixel(page, client, _goal(console))
+    _wait(page, lambda: ctrl.snapshot().goal_px is not None, 10, "the goal")
+    _start(page, ctrl)
+    _wait_state(ctrl, lambda s: s.phase is Phase.ALIGN and np.any(robot.last_sent), 60)
+    button = page.get_by_role("button", name="E-STOP")
+    button.evaluate("b => b.addEventListener('click', () => { window.rvcEstopAt = performance.timeOrigin + "
+                    "performance.now(); }, {capture: true})")  # when the click reaches the page, not Playwright's wait
+    n0 = len(stopped_at)
+    button.click()
+    _wait(page, lambda: len(stopped_at) > n0, 10, "the robot to stop", step_ms=2)
+    latency_ms = stopped_at[n0] - page.evaluate("() => window.rvcEstopAt")
+    assert not np.any(robot.last_sent)  # zero velocity commanded
+    s = _wait_state(ctrl, lambda s: s.phase is Phase.ESTOPPED, 30)
+    assert s.message == "E-stop"
+    s = _wait_state(ctrl, lambda n: n.sim_t > s.sim_t + 0.6, 30)  # the joints settle (servo lag)
+    _wait_state(ctrl, lambda n: n.sim_t > s.sim_t + 0.3, 30)
+    assert np.abs(robot.q_true - s.q).max() < 1e-7  # nothing moves after the E-stop
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    (SHOTS / "estop_latency.json").write_text(json.dumps({"click_to_zero_command_ms": latency_ms}))
+    print(f"\nE-stop: browser click to zero commanded velocity {latency_ms:.0f} ms")
+    assert latency_ms < 2000
