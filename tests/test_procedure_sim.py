@@ -6,7 +6,8 @@ import pytest
 
 from rvc.config import load_scenario
 from rvc.sim.oracles import OracleContactDetector, OraclePunctureDetector, OracleTipDetector
-from rvc.trials.campaign import run_eye, summarize
+from rvc.trials.campaign import run_eye, summarize, write_campaign
+from rvc.trials.report import write_report
 
 
 def oracle_detectors(world):
@@ -15,7 +16,7 @@ def oracle_detectors(world):
 
 
 @pytest.mark.slow
-def test_back_to_back_procedures_end_in_hold_with_the_tip_in_the_lumen():
+def test_back_to_back_procedures_end_in_hold_with_the_tip_in_the_lumen(tmp_path):
     # trial 0 without MPC, trial 1 with MPC, same eye back to back (paper protocol)
     trials = run_eye(load_scenario(), eye=0, per_eye=2, mpc_from=1, detectors=oracle_detectors)
     assert [t["mpc"] for t in trials] == [False, True]
@@ -28,6 +29,11 @@ def test_back_to_back_procedures_end_in_hold_with_the_tip_in_the_lumen():
         assert abs(t["puncture_overshoot_um"][2]) < 26.0
     s = summarize(trials, wall_s=1.0)
     assert s["n_success"] == 2 and s["double_punctures"] == 0
+    write_campaign(trials, s, tmp_path)  # and the report of it (issue 6): table and figures
+    report = write_report(tmp_path).read_text()
+    assert "| placement error xy, um | mean" in report and "mean 9, max 16" in report
+    assert {f.name for f in (tmp_path / "figures").glob("*.png")} == {
+        "A_B_goals_trajectories.png", "C-J_pixel_error_ncc.png", "K-P_per_trial.png"}
     # same seed, same result
     again = run_eye(load_scenario(), eye=0, per_eye=1, mpc_from=1, detectors=oracle_detectors)
     assert again[0]["xy_error_um"] == pytest.approx(trials[0]["xy_error_um"], abs=1e-9)

@@ -26,6 +26,7 @@ from rvc.procedure.navigation import Phase, ProcedureParams
 from rvc.sim.eye import VEIN
 from rvc.sim.microscope import project
 from rvc.sim.world import SimWorld
+from rvc.trials.report import write_report
 
 CONTROL_DT = 0.004
 TRIAL_LIMIT_S = 150.0
@@ -323,4 +324,5 @@ def run_campaign(scenario: Scenario, eyes: int, per_eye: int, mpc: str, jobs: in
     trials = sorted((t for eye in per for t in eye), key=lambda t: t["trial"])
     summary = summarize(trials, time.perf_counter() - wall0)
     write_campaign(trials, summary, out)
+    write_report(out)
     return summary
