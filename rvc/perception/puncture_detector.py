@@ -6,7 +6,8 @@ schedule from the frame timestamps (a step on the first frame at or after each
 tick of a 7 Hz grid, as the network was trained), crops 224 x 224 around the
 tip (kept inside the image) and steps the recurrent network with its hidden
 state carried over.  A puncture is reported once the probability reaches
-``threshold`` on ``consecutive`` network steps in a row.
+``threshold`` on ``consecutive`` network steps in a row (defaults 0.5 on 2
+steps: no early trigger on the first 60 training events; models/puncture_net.md).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ class PunctureReading:
 
 
 class PunctureDetector:
-    def __init__(self, weights: Path | None = None, threshold: float = 0.5, consecutive: int = 1,
+    def __init__(self, weights: Path | None = None, threshold: float = 0.5, consecutive: int = 2,
                  bf16: bool | None = None):
         if not 0.0 < threshold < 1.0:
             raise ValueError(f"threshold must be in (0, 1), got {threshold!r}")

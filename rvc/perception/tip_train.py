@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 import torch
 
-from rvc.perception.tip_net import TipNet, bf16_supported, decode, tip_loss
+from rvc.perception.tip_net import TipNet, bf16_supported, tip_loss
 from rvc.perception.weights import load_weights, save_weights
 
 CROP = 128  # the run-time tracking crop (rvc.perception.tip_detector)
