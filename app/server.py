@@ -27,6 +27,7 @@ import viser.transforms as vtf
 from app.controller import Controller, Snapshot
 from app.geometry import MM, ImagePlane, ray_to_pixel, tilted_rotation
 from app.overlay import draw_overlay
+from rvc.perception.goal_check import goal_warnings
 from rvc.procedure.navigation import ACTIVE, Phase
 from rvc.robot.kinematics import urdf_xml
 from rvc.sim.eye import VEIN
@@ -338,11 +339,31 @@ class Console:
 
         def set_goal():
             u, v = ray_to_pixel(FEED, np.array(event.ray_origin), np.array(event.ray_direction))
+            image = self.controller.snapshot().image
+            warnings = [] if image is None else goal_warnings(image, (u, v))
+            if warnings:  # off a vessel or near the edge: asked, never used on its own
+                self._confirm_goal(client, u, v, warnings)
+                return
             self.controller.set_goal(u, v)
 
         if self._run(client, "Goal not set", set_goal):
             self._refresh_all()
             self.click_ms = (time.perf_counter() - t0) * 1e3
+
+    def _confirm_goal(self, client: viser.ClientHandle, u: float, v: float, warnings: list[str]) -> None:
+        """Ask before using a doubtful goal; Cancel (or closing) leaves the goal as it was."""
+        with client.gui.add_modal("Confirm the goal") as modal:
+            client.gui.add_markdown(f"Goal ({u:.0f}, {v:.0f}) px: " + "; ".join(warnings) + ".")
+            use = client.gui.add_button("Use this goal", color="yellow")
+            cancel = client.gui.add_button("Cancel")
+
+        def confirmed(_):
+            modal.close()
+            if self._has_control(client) and self._run(client, "Goal not set", lambda: self.controller.set_goal(u, v)):
+                self._refresh_all()
+
+        use.on_click(confirmed)
+        cancel.on_click(lambda _: modal.close())
 
     def _set_rcm(self, client) -> None:
         if self._has_control(client) and self._run(client, "RCM not set", self.controller.set_rcm):
