@@ -170,6 +170,8 @@ class Controller:
             record = None
         if record is not None:
             self._publish(record)
+        elif len(self.loop.events) != len(self._snapshot.events) and self._snapshot.record is not None:
+            self._publish(self._snapshot.record)  # a stop between frames (camera watchdog): shown at once
 
     def _rtf(self) -> float:
         """Simulated over wall seconds across the last ``RTF_WINDOW_S`` of frames (1.0 until there are two)."""

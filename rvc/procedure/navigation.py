@@ -58,9 +58,10 @@ class ProcedureParams:
     contact_settle_s: float = 0.1  # pause between contact and insertion
     max_lowering_m: float = 3.0e-3  # no contact within this much lowering -> abort
     max_insertion_m: float = 150e-6  # hard cap on insertion past contact (never reaches the far wall)
-    # the tip network's peak mass (models/tip_net.md) is poorly calibrated: 0.1-0.3 even when
-    # accurate on a blurred needle, but ~0.05 when far off; below this the tip counts as unseen
-    min_tip_confidence: float = 0.2
+    # the tip network's peak mass (models/tip_net.md): 96 % of held-out frames below 0.6 mm reach 0.1
+    # (p95 error 12 px there, all frames 27 px); in procedures accurate estimates often score 0.1-0.3,
+    # and the alignment judges a median of frames, robust to the outliers this lets through
+    min_tip_confidence: float = 0.1
     tip_lost_s: float = 0.5  # tip unseen this long while servoing -> abort
     time_limit_s: float = 180.0
     retract_m: float = 0.5e-3

@@ -70,7 +70,7 @@ def simulated_click(world: SimWorld, rng: np.random.Generator) -> tuple[np.ndarr
 
 
 def operator_preposition(world: SimWorld, target: np.ndarray, rng: np.random.Generator, distance_m: tuple[float, float],
-                         height_m: tuple[float, float] = (0.3e-3, 0.6e-3)) -> None:
+                         height_m: tuple[float, float] = (0.1e-3, 0.3e-3)) -> None:
     """The operator brings the needle roughly above the retina near the target before the clicks
     (paper, Experiments), jogging the SHER stages through its velocity interface."""
     q = world.robot.q_true.copy()
