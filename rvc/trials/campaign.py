@@ -32,6 +32,7 @@ CONTROL_DT = 0.004
 TRIAL_LIMIT_S = 150.0
 SUCCESS_XY_UM = 30.0
 EDGE_PX = 60  # simulated clicks stay this far inside the image
+SPARE_EYES = 5
 NO_MPC_PARAMS = dict(mpc=False, align_speed_m_s=0.25e-3, lower_speed_m_s=0.1e-3)
 
 
@@ -227,8 +228,18 @@ def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int,
 
 def run_eye(scenario: Scenario, eye: int, per_eye: int, mpc_from: int, detectors: Callable = real_detectors,
             params: ProcedureParams | None = None, progress: Callable[[dict], None] | None = None) -> list[dict]:
-    """``per_eye`` trials back to back on eye number ``eye``; trials ``>= mpc_from`` (campaign-wide index) use MPC."""
-    world = SimWorld(scenario.with_seed(scenario.seed + eye))
+    """``per_eye`` trials back to back on eye number ``eye``; trials ``>= mpc_from`` (campaign-wide index) use MPC.
+    An eye with no vein in view running along the needle is replaced by a spare one (seed + 1000 k), as a
+    lab would take another eye."""
+    for spare in range(SPARE_EYES + 1):
+        world = SimWorld(scenario.with_seed(scenario.seed + eye + 1000 * spare))
+        try:
+            simulated_click(world, np.random.default_rng(0))
+            break
+        except RuntimeError:
+            continue
+    else:
+        raise RuntimeError(f"eye {eye}: neither it nor {SPARE_EYES} spare eyes show a vein along the needle")
     base = params or ProcedureParams()
     tip, contact, puncture = detectors(world)
     loop = ProcedureLoop(world.robot, world.camera, tip, contact, puncture, dataclasses.replace(base, mpc=True),
