@@ -291,6 +291,17 @@ def _eval_puncture(args) -> dict:
 
     torch.set_num_threads(args.threads)
     detector = PunctureDetector(Path(args.weights) if args.weights else None)
+    if args.set:
+        from rvc.perception.puncture_eval import evaluate_puncture_set
+
+        result = {"kind": "puncture", "set": args.set, "crop_centre": "true tip pixel",
+                  "speeds": "each event's own (0.05-0.3 mm/s)", **evaluate_puncture_set(detector, Path(args.set))}
+        z = result["dz_implied_um"] or {"mean": float("nan"), "max": float("nan")}
+        d = result["delay_s"] or {"median": float("nan")}
+        print(f"puncture ({args.set}): {result['detected']}/{result['n']} detected, {result['early']} early, "
+              f"{result['missed']} missed; delay median {d['median']:.3f} s; Dz implied mean {z['mean']:.1f} um, "
+              f"max {z['max']:.1f} um (paper: 11 / 26)")
+        return result
     seqs = _puncture_sequences(load_scenario(args.scenario), args.n, HELDOUT_SEEDS, args.start, INSERT_SPEED)
     result = {"kind": "puncture", "scenario": args.scenario or "default",
               "heldout_seeds": f"{HELDOUT_SEEDS.start}+{args.start}", "insertion_speed_mm_s": INSERT_SPEED * 1e3,
@@ -445,6 +456,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--n", type=int, default=300, help="images (tip) or sequences (contact, puncture: use 50)")
     e.add_argument("--start", type=int, default=1000, help="offset into the held-out seed range")
     e.add_argument("--weights", default=None)
+    e.add_argument("--set", default=None, help="puncture: score on this rendered held-out set (rvc dataset puncture --split heldout) instead of rendering fresh sequences")
     e.add_argument("--threads", type=int, default=2)
     e.add_argument("--out", required=True, help="metrics JSON")
     e.set_defaults(func=_eval)

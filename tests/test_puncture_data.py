@@ -102,6 +102,20 @@ def test_head_stage_trains_on_cached_features_with_the_tip_encoder(tmp_path):
     PunctureDetector(out)
 
 
+def test_scoring_on_a_rendered_set_counts_every_event(weights, tmp_path):
+    from rvc.perception.puncture_eval import evaluate_puncture_set
+
+    ev = _event(n=30, tp=0.6)
+    np.savez(tmp_path / "event_0001.npz", crops=ev.crops, t=ev.t, puncture_time=ev.puncture_time, insert_index=5,
+             speed=1e-4, direction=np.array([0.0, 0.7, -0.7]), release_s=0.2)
+    r = evaluate_puncture_set(PunctureDetector(weights, threshold=1e-6, consecutive=1), tmp_path)  # fires at once
+    assert r["n"] == 1 and r["early"] == 1 and r["detected"] == 0
+    r = evaluate_puncture_set(PunctureDetector(weights, threshold=1 - 1e-9), tmp_path)  # never fires
+    assert r["missed"] == 1
+    with pytest.raises(ValueError, match="no event_"):
+        evaluate_puncture_set(PunctureDetector(weights), tmp_path / "empty")
+
+
 def test_detector_steps_at_7hz_and_reset_forgets(weights):
     det = PunctureDetector(weights)
     rng = np.random.default_rng(0)

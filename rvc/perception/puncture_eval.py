@@ -12,9 +12,12 @@ and ``puncture_tip_z_m``.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from rvc.perception.puncture_detector import PunctureDetector
+from rvc.types import Frame
 
 SWEEP_THRESHOLDS = (0.3, 0.5, 0.7, 0.9)
 SWEEP_CONSECUTIVE = (1, 2)
@@ -31,6 +34,7 @@ def first_trigger(probs: np.ndarray, threshold: float, consecutive: int) -> int 
 
 
 def _stats(v) -> dict | None:
+    v = [x for x in v if x is not None]
     return {"mean": float(np.mean(v)), "median": float(np.median(v)), "max": float(np.max(v))} if len(v) else None
 
 
@@ -91,3 +95,36 @@ def evaluate_puncture(detector: PunctureDetector, sequences) -> dict:
                   for (th, c), out in sweep_rows.items()],
         "events": rows,
     }
+
+
+def evaluate_puncture_set(detector: PunctureDetector, folder) -> dict:
+    """Score on a rendered held-out set (``rvc dataset puncture --split heldout``: 224 px crops on the
+    true tip, each event at its own insertion speed): the detector runs from the insertion's first
+    frame, each crop placed at the centre of a blank frame so it takes that crop back."""
+    rows = []
+    for f in sorted(Path(folder).glob("event_*.npz")):
+        with np.load(f) as d:
+            crops, t, pt = d["crops"], d["t"], float(d["puncture_time"])
+            first, speed, dz = int(d["insert_index"]), float(d["speed"]), abs(float(d["direction"][2]))
+            release = float(d["release_s"])
+        detector.reset()
+        frame = np.zeros((480, 640, 3), np.uint8)
+        hit = None
+        for k in range(first, len(t)):
+            frame[128:352, 208:432] = crops[k]
+            if detector.update(Frame(frame, float(t[k])), (320.0, 240.0)).punctured:
+                hit = k
+                break
+        if hit is None:
+            rows.append({"outcome": "missed", "release_s": release})
+        elif t[hit] < pt:
+            rows.append({"outcome": "early", "release_s": release})
+        else:
+            delay = float(t[hit] - pt)
+            rows.append({"outcome": "detected", "release_s": release, "delay_s": delay, "speed_mm_s": speed * 1e3,
+                         "dz_implied_um": delay * speed * dz * 1e6, "dz_robot_um": None, "dz_tip_um": None})
+    if not rows:
+        raise ValueError(f"{folder}: no event_*.npz puncture events (render them with `rvc dataset puncture`)")
+    return {**_summary(rows), "threshold": detector.threshold, "consecutive": detector.consecutive,
+            "subtle_release_ge_0.15s": _summary([r for r in rows if r["release_s"] >= 0.15]),
+            "pop_release_lt_0.15s": _summary([r for r in rows if r["release_s"] < 0.15]), "events": rows}
