@@ -371,13 +371,13 @@ def _trials(args) -> int:
 
 
 def _faults(args) -> int:
-    from rvc.trials.faults import FAULTS, PHASES, fault_scenario, run_fault_campaign
+    from rvc.trials.faults import FAULTS, PHASES, run_fault_campaign
 
     kinds = list(FAULTS) if args.kinds is None else [k.strip() for k in args.kinds.split(",") if k.strip()]
     phases = list(PHASES) if args.phases is None else [k.strip() for k in args.phases.split(",") if k.strip()]
     if args.seeds < 1:
         raise ValueError("--seeds must be at least 1")
-    base = fault_scenario(load_scenario(args.scenario))
+    base = load_scenario(args.scenario)
     seeds = [base.seed + 100 + k for k in range(args.seeds)]
 
     def show(r):

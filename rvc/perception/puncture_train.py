@@ -129,6 +129,16 @@ def cache_features(net: PunctureNet, events: list[PunctureEvent], looks: int, rn
     return out
 
 
+def _optimise(opt, sched, loss, logits, labels, mask) -> tuple[float, float]:
+    """One optimiser and schedule step; returns the loss and the step accuracy over the unmasked steps."""
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+    sched.step()
+    hits = ((logits.detach() > 0) == (labels > 0.5)).float() * mask
+    return loss.item(), float(hits.sum() / mask.sum())
+
+
 def _digest(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
 
@@ -169,11 +179,7 @@ def train_puncture_head(train_dir: Path, out: Path, encoder_init: Path, steps: i
         x, y, m = (torch.from_numpy(np.stack(a)) for a in (xs, ys, ms))
         logits = net.sequence_logits(torch.nn.functional.dropout(x, 0.1, training=True))
         loss = step_bce(logits, y, m)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-        recent.append((loss.item(), float((((logits.detach() > 0) == (y > 0.5)).float() * m).sum() / m.sum())))
+        recent.append(_optimise(opt, sched, loss, logits, y, m))
         if step % 100 == 0 or step == steps:
             mean_loss, acc = (float(v) for v in np.mean(recent, axis=0))
             recent.clear()
@@ -216,11 +222,7 @@ def train_puncture(train_dir: Path, out: Path, steps: int, n: int | None = None,
         x, y, m = clips_tensor(np.stack(clips)), torch.from_numpy(np.stack(labels)), torch.from_numpy(np.stack(masks))
         logits, recon = net(x, reconstruct=True, grad_steps=grad_steps)
         loss = puncture_loss(logits, y, recon, x[:, HORIZON - recon.shape[1]:], m)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-        recent.append((loss.item(), float((((logits.detach() > 0) == (y > 0.5)).float() * m).sum() / m.sum())))
+        recent.append(_optimise(opt, sched, loss, logits, y, m))
         if step % 10 == 0 or step == steps:
             mean_loss, acc = (float(v) for v in np.mean(recent, axis=0))
             recent.clear()

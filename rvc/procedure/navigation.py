@@ -59,7 +59,7 @@ class ProcedureParams:
     max_lowering_m: float = 3.0e-3  # no contact within this much lowering -> abort
     max_insertion_m: float = 150e-6  # hard cap on insertion past contact (never reaches the far wall)
     # the tip network's peak mass (models/tip_net.md): 96 % of held-out frames below 0.6 mm reach 0.1
-    # (p95 error 12 px there, all frames 27 px); in procedures accurate estimates often score 0.1-0.3,
+    # (the frames that reach it: p95 error 12 px; all frames: 27 px); in procedures accurate estimates score 0.1-0.3,
     # and the alignment judges a median of frames, robust to the outliers this lets through
     min_tip_confidence: float = 0.1
     tip_lost_s: float = 0.5  # tip unseen this long while servoing -> abort

@@ -70,7 +70,6 @@ class SafetyMonitor:
         self._t_prev: float | None = None
         self._reading: tuple[float, np.ndarray] | None = None  # the last fresh encoder reading
         self._stale = 0
-        self.clip_count = 0
 
     def reset(self) -> None:
         """Forget the command history (after a stop); the encoder history is kept."""
@@ -110,9 +109,7 @@ class SafetyMonitor:
             j = int(leaving[0])
             return self._veto(f"joint {self.kin.joint_names[j]} would leave its travel ({q[j]:.4g} moving {qd[j]:+.3g}/s)")
         out = self._clip(t, q, qd)
-        clipped = not np.allclose(out, qd, rtol=1e-9, atol=0.0)
-        self.clip_count += clipped
-        return self._pass(t, out, clipped)
+        return self._pass(t, out, not np.allclose(out, qd, rtol=1e-9, atol=0.0))
 
     def _encoder_fault(self, t: float, q: np.ndarray) -> str | None:
         """Readings that stopped coming, or that jumped faster than any joint moves."""
@@ -139,7 +136,7 @@ class SafetyMonitor:
         lim = self.limits
         vmax = self.kin.velocity_limit * lim.velocity_fraction
         scale = min(1.0, float(np.min(vmax / np.maximum(np.abs(qd), 1e-12))))
-        tip_speed = float(np.linalg.norm((self.kin.spatial_jacobian(q) @ qd)[:3])) if scale > 0 else 0.0
+        tip_speed = float(np.linalg.norm((self.kin.spatial_jacobian(q) @ qd)[:3]))
         if tip_speed * scale > lim.tip_speed_m_s:
             scale = lim.tip_speed_m_s / tip_speed
         out = qd * scale

@@ -58,7 +58,7 @@ def run_fault(scenario: Scenario, kind: str, phase: str, seed: int, detectors: C
         raise ValueError(f"unknown fault kind {kind!r}; expected one of {', '.join(FAULTS)}")
     if phase not in PHASES:
         raise ValueError(f"unknown phase {phase!r}; expected one of {', '.join(PHASES)}")
-    world = SimWorld(scenario.with_seed(seed))
+    world = SimWorld(dataclasses.replace(scenario.with_seed(seed), faults=()))  # only the injected fault
     tip, contact, puncture = detectors(world)
     limits = SafetyLimits()
     loop = ProcedureLoop(world.robot, world.camera, tip, contact, puncture, params or ProcedureParams(), kin=world.kin,
@@ -149,8 +149,3 @@ def run_fault_campaign(scenario: Scenario, kinds: list[str], phases: list[str], 
                "realtime_factor": sum(r["sim_s"] for r in runs) / max(time.perf_counter() - wall0, 1e-9)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
-
-
-def fault_scenario(scenario: Scenario) -> Scenario:
-    """The campaign's base: the scenario without its own faults (each run injects one)."""
-    return dataclasses.replace(scenario, faults=())
