@@ -61,6 +61,7 @@ class NeedleConfig:
     tip_diameter_um: float = _f(12.0, 10.0, 15.0, "outer diameter at the tip")
     taper_um_per_mm: float = _f(45.0, 5.0, 200.0, "outer-diameter growth per mm from the tip")
     max_deflection_um: float = _f(160.0, 20.0, 500.0, "tip deflection at which the glass tip breaks")
+    lateral_skid: float = _f(0.6, 0.0, 2.0, "sideways slip of the pressed tip off a vessel's crown per um of bend")
 
 
 @dataclass(frozen=True)

@@ -121,6 +121,20 @@ def test_insertion_cap_without_puncture_aborts():
     assert s.phase is Phase.ABORTED and "insertion cap" in s.message and c.motion == "stop"
 
 
+def test_tip_slide_ends_the_lowering_saying_which_cue_fired():
+    s, _ = lowering()
+    s, c = nav.step(s, obs(0.5, slide_contact=True, motion_done=False), P)
+    assert s.phase is Phase.CONTACT and c.motion == "stop" and s.message == "contact (tip slide)"
+    s, _ = run(s, [obs(0.7)])
+    assert s.phase is Phase.INSERT
+
+
+def test_alignment_that_never_converges_aborts():
+    s = started(goal=(400.0, 240.0))
+    s, c = nav.step(s, obs(P.align_limit_s + 0.1, motion_done=False), P)
+    assert s.phase is Phase.ABORTED and "could not align" in s.message and c.motion == "stop"
+
+
 def test_lowering_cap_aborts():
     s, _ = lowering()
     s, c = nav.step(s, obs(0.5, xyz=(0, 0, 1e-3 - P.max_lowering_m - 1e-5), motion_done=False), P)

@@ -175,3 +175,20 @@ def test_far_wall_holds_a_vertical_push_and_gives_to_forward_travel():
         mech.step(k, axis, ZERO, t)
     assert mech.state.double_puncture_time is not None
     assert travel * np.cos(PITCH) == pytest.approx(vessel.far_wall_tenting_m, abs=2 * STEP)
+
+
+def test_pressed_tip_skids_sideways_off_the_vessel_crown_in_proportion_to_the_bend():
+    eye, vessel, p, axis = _setup()
+    heading = axis[:2] / np.linalg.norm(axis[:2])
+    side = np.array([-heading[1], heading[0]])
+    lateral = {}
+    for skid in (0.0, 0.6):
+        mech = NeedleTissue(eye, EyeConfig(), NeedleConfig(lateral_skid=skid))
+        z, t = _lower_to_contact(mech, eye, p, axis)
+        for _ in range(80):  # 40 um of pure lowering past contact
+            z -= STEP
+            t += 1e-3
+            st = mech.step(np.array([p[0], p[1], z]), axis, ZERO, t)
+        lateral[skid] = float(st.deflection[:2] @ side)
+        bend = st.deflection[2]
+    assert abs(lateral[0.6] - lateral[0.0]) == pytest.approx(0.6 * bend, rel=1e-6)

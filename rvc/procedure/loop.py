@@ -31,6 +31,7 @@ from rvc.control.rcm_trajectory import RcmTrajectoryOptimizer, Trajectory, rcm_e
 from rvc.control.tracker import TrajectoryTracker
 from rvc.interfaces import ContactDetector, Microscope, PunctureDetector, Robot, TipDetector
 from rvc.perception.retina_motion import RetinaMotion
+from rvc.perception.tip_motion import UnexplainedTipMotion
 from rvc.procedure import navigation as nav
 from rvc.procedure.safety import SafetyLimits, SafetyMonitor
 from rvc.robot.kinematics import SherKinematics
@@ -49,6 +50,7 @@ class ProcedureLoop:
         self.robot, self.camera = robot, camera
         self.tip_detector, self.contact_detector, self.puncture_detector = tip, contact, puncture
         self.params = params or nav.ProcedureParams()
+        self.slide_detector = UnexplainedTipMotion(self.params.contact_slide_px, window_m=40e-6)
         self.kin = kin or SherKinematics()
         self.optimizer = optimizer or RcmTrajectoryOptimizer(n_traj=self.params.n_traj)
         self.tracker = TrajectoryTracker(self.kin)
@@ -67,6 +69,7 @@ class ProcedureLoop:
         self._qd_sent = np.zeros(5)
         self._last_tip = None
         self._ncc = None
+        self._slide = None
         self._puncture = None
         self._solve_ms: float | None = None
         self._retina: RetinaMotion | None = None  # reference: the frame at Start
@@ -221,9 +224,14 @@ class ProcedureLoop:
         self._track_retina(frame, request)
         q_frame = self._q_at(frame.t)
         pose_frame = self.kin.tip_pose(q_frame)
+        self._slide = self.slide_detector.update(tip, pose_frame.translation, self.state.servo.J,
+                                                 self.state.lower_start_z - pose_frame.translation[2]) if (
+            self.state.contact_armed and phase is nav.Phase.LOWER) else None
         obs = nav.Observation(
             t=frame.t, tip_xyz=pose_frame.translation.copy(), tip_axis=pose_frame.rotation[:, 2].copy(), tip=tip,
             contact=bool(self._ncc is not None and self._ncc.contact),
+            slide_contact=bool(self._slide is not None and self._slide.fired),
+
             puncture=bool(self._puncture is not None and self._puncture.punctured),
             motion_done=self._motion_done(js.q), request=request, goal_shift_px=self._goal_shift)
         self.state, cmd = nav.step(self.state, obs, p)
@@ -261,6 +269,7 @@ class ProcedureLoop:
     def _act(self, cmd: nav.Command, frame, crop_px, t_now: float) -> None:
         if cmd.start_contact:
             self.contact_detector.start(frame.image, crop_px)
+            self.slide_detector.reset()
         if cmd.start_puncture:
             self.puncture_detector.reset()
         if cmd.motion == "stop":
@@ -294,6 +303,7 @@ class ProcedureLoop:
             "ncc_score": None if self._ncc is None else self._ncc.score,
             "ncc_drop": None if self._ncc is None else self._ncc.drop,
             "ncc_roi": None if self._ncc is None else list(self._ncc.roi),
+            "tip_slide_px": None if self._slide is None else self._slide.motion_px,
             "puncture_probability": None if self._puncture is None else self._puncture.probability,
             "q": js.q.tolist(),
             "tip_m": pose.translation.tolist(),

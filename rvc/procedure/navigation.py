@@ -49,10 +49,11 @@ class ProcedureParams:
     eta_m: float = 40e-6  # lowering step along robot Z
     n_traj: int = 64  # trajectory waypoints
     gamma: float = 0.18  # NCC contact threshold
+    contact_slide_px: float = 2.5  # second contact cue: unexplained tip motion over the last 40 um of lowering
     mpc: bool = True  # re-plan every cycle (and re-target the XY servo every frame)
     align_speed_m_s: float = 0.5e-3
     lower_speed_m_s: float = 0.2e-3
-    insert_speed_m_s: float = 0.1e-3
+    insert_speed_m_s: float = 0.05e-3  # slow: 20-60 um lie between the puncture and the far wall, 0.4-1.2 s here
     max_align_step_m: float = 0.5e-3  # one servo waypoint at most this far
     settle_frames: int = 5  # frames whose median tip pixel judges the alignment (robust to outliers)
     contact_settle_s: float = 0.1  # pause between contact and insertion
@@ -62,8 +63,10 @@ class ProcedureParams:
     # (the frames that reach it: p95 error 12 px; all frames: 27 px); in procedures accurate estimates score 0.1-0.3,
     # and the alignment judges a median of frames, robust to the outliers this lets through
     min_tip_confidence: float = 0.1
+    broyden_min_confidence: float = 0.5  # Broyden updates only from estimates at least this confident
     tip_lost_s: float = 0.5  # tip unseen this long while servoing -> abort
     time_limit_s: float = 180.0
+    align_limit_s: float = 60.0  # the first alignment has not converged within this -> abort
     retract_m: float = 0.5e-3
     rcm_distance_m: float = 0.02  # virtual RCM this far up the tool axis (paper's experiments)
 
@@ -92,6 +95,7 @@ class Observation:
     tip_axis: np.ndarray  # tool axis r_z (unit, robot frame)
     tip: TipEstimate | None = None
     contact: bool = False  # NCC detector fired on this frame
+    slide_contact: bool = False  # the tip slid in the image while the robot only descended (tip_motion.py)
     puncture: bool = False  # puncture detector fired on this frame
     motion_done: bool = True  # the tracker has reached the current waypoint and is at rest
     request: str | None = None  # operator: start, stop, estop, retract, reset
@@ -239,10 +243,15 @@ def _settled_px(state: NavState, obs: Observation, px: np.ndarray, params: Proce
 def _align(state: NavState, obs: Observation, params: ProcedureParams):
     if state.contact_armed and obs.contact:  # contact while re-aligning during the lowering
         return _enter(state, Phase.CONTACT, obs.t, "contact", contact_xyz=obs.tip_xyz.copy(), waypoint=None), Command("stop")
+    if not state.contact_armed and obs.t - state.started_t > params.align_limit_s:
+        return abort(state, obs.t, f"could not align the tip with the goal within {params.align_limit_s:.0f} s")
     px, stop = _servoing_tip(state, obs, params)
     if stop:
         return stop
-    state = dataclasses.replace(state, tip_seen_t=obs.t, message="", servo=observe(state.servo, obs.tip_xyz, px, params.servo))
+    servo = state.servo
+    if obs.tip.confidence >= params.broyden_min_confidence:  # a doubtful estimate never teaches the Jacobian
+        servo = observe(servo, obs.tip_xyz, px, params.servo)
+    state = dataclasses.replace(state, tip_seen_t=obs.t, message="", servo=servo)
     goal = current_goal(state, obs)
     if params.mpc and not obs.motion_done and np.linalg.norm(goal - px) > 3 * params.alpha_px:
         return _servo_move(state, obs, px, params)
@@ -273,8 +282,10 @@ def _lower(state: NavState, obs: Observation, params: ProcedureParams):
     one ends and the drift is judged on a rolling median, so the needle descends
     smoothly (the tip barely moves in the image during Z motion).
     """
-    if obs.contact:
-        return _enter(state, Phase.CONTACT, obs.t, "contact", contact_xyz=obs.tip_xyz.copy(), waypoint=None), Command("stop")
+    if obs.contact or obs.slide_contact:
+        why = "NCC drop" if obs.contact else "tip slide"
+        return _enter(state, Phase.CONTACT, obs.t, "contact", contact_xyz=obs.tip_xyz.copy(), waypoint=None,
+                      message=f"contact ({why})"), Command("stop")
     if state.lower_start_z - obs.tip_xyz[2] > params.max_lowering_m:
         return abort(state, obs.t, f"no contact within {params.max_lowering_m * 1e3:.1f} mm of lowering")
     px, stop = _servoing_tip(state, obs, params)

@@ -20,13 +20,14 @@ from pathlib import Path
 import numpy as np
 
 from rvc.config import Scenario
+from rvc.procedure.navigation import ProcedureParams
 from rvc.sim.datasets import random_scenario
 from rvc.sim.scripted import pick_target
 from rvc.sim.world import GroundTruth, SimWorld
 from rvc.types import Frame
 
 LOWER_SPEED = 0.2e-3  # m/s along robot Z
-INSERT_SPEED = 0.1e-3  # m/s along the needle axis: the procedure's default insertion speed
+INSERT_SPEED = ProcedureParams().insert_speed_m_s  # m/s along the needle axis: the procedure's default
 INSERT_TRAVEL_M = 250e-6  # no puncture within this much insertion: a RuntimeError
 
 

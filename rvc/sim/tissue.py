@@ -74,6 +74,8 @@ class NeedleTissue:
         self.tissue_share = eye_cfg.tissue_share
         self.retina_cut_m = eye_cfg.retina_puncture_um * 1e-6
         self.max_deflection_m = needle_cfg.max_deflection_um * 1e-6
+        self.skid = needle_cfg.lateral_skid
+        self._skid_side = 1.0
         self.state = TissueState()
         self._cut_origin: np.ndarray | None = None  # kinematic tip at first contact, eye frame
         self._far_origin: np.ndarray | None = None  # kinematic tip when the tip met the inner wall
@@ -114,6 +116,7 @@ class NeedleTissue:
             hit = eye.nearest_vessel(p[:2])
             s.vessel = hit.index if hit is not None and hit.distance < hit.radius else -1
             self._cut_origin = p.copy()
+            self._skid_side = 1.0 if self._side_slope(p[:2], heading) >= 0 else -1.0
         s.press = max(press, 0.0)
         s.cut = max(float(np.dot(p[:2] - self._cut_origin[:2], heading)), 0.0)
         vessel = eye.vessels[s.vessel] if s.vessel >= 0 else None
@@ -136,12 +139,13 @@ class NeedleTissue:
         # then the stored lag pulls it back along the needle.
         elbow = p - self.tip_segment_m * n
         rest_z = surface - tissue
-        reach = np.sqrt(max(self.tip_segment_m**2 - (elbow[2] - rest_z) ** 2, 0.0))
-        tip_xy = elbow[:2] + reach * heading
-        # On a sloping surface (the flank of a vessel) the pressed tip also slips downhill sideways.
-        side = np.array([-heading[1], heading[0]])
-        slope = (eye.surface_z(p[:2] + 3e-6 * side) - eye.surface_z(p[:2] - 3e-6 * side)) / 6e-6
-        tip_xy = tip_xy - np.clip(slope, -1.0, 1.0) * bend * side
+        # On a sloping surface (the flank of a vessel) the pressed tip also slips downhill
+        # sideways, and on a vessel the pliable tip skids off the convex crown toward the side
+        # it landed on; the segment swings about the elbow, its length unchanged.
+        slope = self._side_slope(p[:2], heading)
+        lateral = -np.clip(slope, -1.0, 1.0) * bend - (self.skid * self._skid_side * bend if vessel is not None else 0.0)
+        reach = np.sqrt(max(self.tip_segment_m**2 - (elbow[2] - rest_z) ** 2 - lateral**2, 0.0))
+        tip_xy = elbow[:2] + reach * heading + lateral * np.array([-heading[1], heading[0]])
         return np.array([*tip_xy, rest_z]) - s.lag * n
 
     def _puncture(self, p, n, vessel, t):
@@ -169,7 +173,8 @@ class NeedleTissue:
         offset = np.array([*(tip[:2] - hit.point), tip[2] - zc])
         radial = float(np.linalg.norm(offset))
         r_in = max(hit.radius - v.wall_m, 1e-6)
-        if offset[2] > 0 and radial > hit.radius:  # withdrawn back out through the entry hole
+        near_hole = np.linalg.norm(tip - s.puncture_tip) < 4.0 * v.wall_m
+        if offset[2] > 0 and radial > hit.radius and near_hole:  # withdrawn back out through the entry hole
             self._release_contact()
             s.lag, s.vessel = 0.0, -1
             self._entered = False
@@ -180,7 +185,7 @@ class NeedleTissue:
             self._far_origin = None
             self._entered = True
             return tip
-        if not self._entered and np.linalg.norm(tip - s.puncture_tip) < 4.0 * v.wall_m:
+        if not self._entered and near_hole:
             return tip  # still passing through the hole it cut in the near wall
         # On the inner wall: the wall holds the tip (the needle bends) and is cut
         # only by forward travel along the needle, like the near wall.
@@ -195,6 +200,11 @@ class NeedleTissue:
         return np.array([*(hit.point + held[:2]), zc + held[2]])
 
     # ----------------------------------------------------------------- helpers
+    def _side_slope(self, xy, heading) -> float:
+        """Surface slope across the needle's heading at ``xy`` (eye frame)."""
+        side = 3e-6 * np.array([-heading[1], heading[0]])
+        return float(self.eye.surface_z(xy + side) - self.eye.surface_z(xy - side)) / 6e-6
+
     def _release_contact(self):
         """The needle is free again: the site's events end (damage stays on record)."""
         s = self.state

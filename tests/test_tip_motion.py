@@ -1,0 +1,60 @@
+"""The unexplained-tip-motion contact cue (rvc/perception/tip_motion.py): quiet while the
+tip moves as the robot's travel explains, fires when it slides, ignores doubtful
+estimates and detector glitches."""
+
+import numpy as np
+import pytest
+
+from rvc.perception.tip_motion import UnexplainedTipMotion
+from rvc.types import TipEstimate
+
+J = 136e3 * np.eye(2)  # px per m of robot XY (136 px/mm)
+DZ = 6.7e-6  # lowering per frame at 0.2 mm/s and 30 Hz
+
+
+def _lower(det, n, slide_per_frame_px=0.0, start_slide_at=None, xy_step_m=0.0, noise=0.4, seed=0):
+    """Frames of a lowering along -Z (plus an XY drift of the robot), the tip optionally sliding in +u."""
+    rng = np.random.default_rng(seed)
+    xyz = np.array([0.0, 0.0, 1e-3])
+    slid, out = 0.0, []
+    for i in range(n):
+        xyz = xyz + np.array([xy_step_m, 0.0, -DZ])
+        if start_slide_at is not None and i >= start_slide_at:
+            slid += slide_per_frame_px
+        u = 320.0 + J[0, 0] * xyz[0] + slid + rng.normal(0, noise)
+        tip = TipEstimate(u, 240.0 + rng.normal(0, noise), 0.9, i / 30)
+        out.append(det.update(tip, xyz, J, 1e-3 - xyz[2]))
+    return out
+
+
+def _contact():
+    return UnexplainedTipMotion(2.5, window_m=40e-6)
+
+
+def test_quiet_while_the_tip_only_descends_or_follows_the_robot():
+    assert not any(r.fired for r in _lower(_contact(), 120))
+    assert not any(r.fired for r in _lower(_contact(), 120, xy_step_m=2e-6))  # explained by J
+
+
+def test_fires_soon_after_the_tip_starts_sliding():
+    readings = _lower(_contact(), 120, slide_per_frame_px=0.5, start_slide_at=60)
+    first = next(i for i, r in enumerate(readings) if r.fired)
+    assert 60 < first <= 60 + 12  # 2.5 px of slide at 0.5 px per frame, plus the medians' lag
+    assert readings[first].motion_px == pytest.approx(3.0, abs=1.5)
+
+
+def test_ignores_low_confidence_frames_and_glitch_jumps():
+    det = _contact()
+    assert det.update(TipEstimate(1.0, 1.0, 0.1, 0.0), np.zeros(3), J, 0.0).motion_px is None
+    assert not any(r.fired for r in _lower(det, 60))
+    z = 1e-3 - 60 * DZ
+    jumps = [det.update(TipEstimate(420.0, 320.0, 0.9, 2.0), [0, 0, z - k * DZ], J, 1e-3 - z + k * DZ)
+             for k in range(1, 7)]
+    assert not any(r.fired for r in jumps)  # 100 px is the detector jumping, not a slide
+
+
+def test_rejects_bad_parameters():
+    with pytest.raises(ValueError, match="tip-motion"):
+        UnexplainedTipMotion(0.0, window_m=40e-6)
+    with pytest.raises(ValueError, match="tip-motion"):
+        UnexplainedTipMotion(9.0, window_m=40e-6, max_jump_px=8.0)
