@@ -352,15 +352,22 @@ def _eval(args) -> int:
     return 0
 
 
+def _compare(args) -> int:
+    from rvc.trials.compare import write_comparison
+
+    print(f"written {write_comparison([Path(f) for f in args.folders], Path(args.out))}")
+    return 0
+
+
 def _trials(args) -> int:
     from rvc.trials.campaign import run_campaign
 
+    if args.per_eye is None:
+        args.per_eye = {"autonomous": 6, "assisted": 8, "freehand": 2}[args.mode]
     if args.eyes < 1 or args.per_eye < 1 or args.jobs < 1:
         raise ValueError("--eyes, --per-eye and --jobs must be at least 1")
-    if args.mode != "autonomous":
-        raise ValueError(f"--mode {args.mode}: the operator models are not built yet (only autonomous)")
     mpc = "none" if args.no_mpc else "all" if args.mpc else "paper"
-    s = run_campaign(load_scenario(args.scenario), args.eyes, args.per_eye, mpc, args.jobs, Path(args.out))
+    s = run_campaign(load_scenario(args.scenario), args.eyes, args.per_eye, mpc, args.jobs, Path(args.out), args.mode)
     fmt = lambda d: "-" if d is None else f"mean {d['mean']:.1f}, max {d['max']:.1f}"  # noqa: E731
     print(f"{s['n_success']}/{s['n_trials']} success, {s['double_punctures']} double punctures, {s['aborted']} aborted; "
           f"xy error um {fmt(s['xy_error_um'])} (paper 9 / 16); RCM error um {fmt(s['rcm_error_um'])} (paper max 22); "
@@ -472,14 +479,21 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("trials", help="run a cannulation campaign headless (the paper's 24-trial protocol)")
     c.add_argument("--scenario", default=None)
     c.add_argument("--eyes", type=int, default=4)
-    c.add_argument("--per-eye", type=int, default=6)
-    c.add_argument("--mode", choices=["autonomous", "assisted", "freehand"], default="autonomous")
+    c.add_argument("--per-eye", type=int, default=None,
+                   help="trials per eye (default as in the paper: 6 autonomous, 8 assisted, 2 free-hand on 4 eyes)")
+    c.add_argument("--mode", choices=["autonomous", "assisted", "freehand"], default="autonomous",
+                   help="who performs the trials: the system, or the modelled surgeon with the SHER or free-hand")
     g = c.add_mutually_exclusive_group()
     g.add_argument("--no-mpc", action="store_true", help="every trial without MPC")
     g.add_argument("--mpc", action="store_true", help="every trial with MPC (default: the first half without)")
     c.add_argument("--jobs", type=int, default=1, help="eyes run in parallel processes")
     c.add_argument("--out", required=True)
     c.set_defaults(func=_trials)
+
+    c = sub.add_parser("compare", help="comparison report of campaigns (autonomous vs assisted vs free-hand)")
+    c.add_argument("folders", nargs="+", help="campaign folders written by rvc trials")
+    c.add_argument("--out", required=True)
+    c.set_defaults(func=_compare)
 
     f = sub.add_parser("faults", help="fault-injection campaign: every fault kind x phase x seed (issue 7)")
     f.add_argument("--scenario", default=None)

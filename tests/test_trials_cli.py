@@ -12,7 +12,7 @@ DESIGN_KEYS = {"n_trials", "n_success", "double_punctures", "aborted", "xy_error
 @pytest.mark.parametrize("argv, message", [
     (["--eyes", "0"], "--eyes"),
     (["--per-eye", "-1"], "--eyes, --per-eye"),
-    (["--mode", "assisted"], "operator models"),
+    (["--mode", "assisted", "--per-eye", "0"], "--eyes, --per-eye"),
 ])
 def test_bad_campaign_arguments_are_refused_before_anything_runs(argv, message, tmp_path, capsys):
     assert main(["trials", *argv, "--out", str(tmp_path / "c")]) == 2

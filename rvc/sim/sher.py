@@ -119,6 +119,16 @@ class SimSher:
         self._sent = np.zeros(5)
         self._r = self._q.copy()
 
+    def carry_to(self, q: np.ndarray) -> None:
+        """Free-hand trials (operator models): the needle is in the surgeon's hand, not driven by the
+        stages; its pose follows ``q`` directly (no controller, no limits)."""
+        self._pending.clear()
+        self._v = np.zeros(5)
+        self._sent = np.zeros(5)
+        self._qd = np.zeros(5)
+        self._q = np.asarray(q, float).copy()
+        self._r = self._q.copy()
+
     # Simulator side -----------------------------------------------------
 
     @property

@@ -226,20 +226,27 @@ def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int,
     return result
 
 
-def run_eye(scenario: Scenario, eye: int, per_eye: int, mpc_from: int, detectors: Callable = real_detectors,
-            params: ProcedureParams | None = None, progress: Callable[[dict], None] | None = None) -> list[dict]:
-    """``per_eye`` trials back to back on eye number ``eye``; trials ``>= mpc_from`` (campaign-wide index) use MPC.
-    An eye with no vein in view running along the needle is replaced by a spare one (seed + 1000 k), as a
-    lab would take another eye."""
+def _eye_world(scenario: Scenario, eye: int) -> SimWorld:
+    """Eye number ``eye``; one with no vein in view running along the needle is replaced by a spare
+    (seed + 1000 k), as a lab would take another eye."""
     for spare in range(SPARE_EYES + 1):
         world = SimWorld(scenario.with_seed(scenario.seed + eye + 1000 * spare))
         try:
             simulated_click(world, np.random.default_rng(0))
-            break
+            return world
         except RuntimeError:
             continue
-    else:
-        raise RuntimeError(f"eye {eye}: neither it nor {SPARE_EYES} spare eyes show a vein along the needle")
+    raise RuntimeError(f"eye {eye}: neither it nor {SPARE_EYES} spare eyes show a vein along the needle")
+
+
+def run_eye(scenario: Scenario, eye: int, per_eye: int, mpc_from: int, detectors: Callable = real_detectors,
+            params: ProcedureParams | None = None, progress: Callable[[dict], None] | None = None,
+            mode: str = "autonomous") -> list[dict]:
+    """``per_eye`` trials back to back on eye number ``eye``; trials ``>= mpc_from`` (campaign-wide index) use MPC.
+    ``mode`` ``assisted`` or ``freehand``: the modelled surgeon performs them (:mod:`rvc.trials.operators`)."""
+    world = _eye_world(scenario, eye)
+    if mode != "autonomous":
+        return _run_operator_eye(world, scenario, eye, per_eye, mode, progress)
     base = params or ProcedureParams()
     tip, contact, puncture = detectors(world)
     loop = ProcedureLoop(world.robot, world.camera, tip, contact, puncture, dataclasses.replace(base, mpc=True),
@@ -254,6 +261,24 @@ def run_eye(scenario: Scenario, eye: int, per_eye: int, mpc_from: int, detectors
         target, goal = simulated_click(world, rng)
         operator_preposition(world, target, rng, (0.4e-3, 1.0e-3) if mpc else (0.15e-3, 0.4e-3))
         r = run_trial(world, loop, goal, index, target_m=target)
+        results.append(r)
+        if progress:
+            progress(r)
+    return results
+
+
+def _run_operator_eye(world: SimWorld, scenario: Scenario, eye: int, per_eye: int, mode: str,
+                      progress: Callable[[dict], None] | None) -> list[dict]:
+    from rvc.trials.operators import for_mode, run_operator_trial
+
+    model = for_mode(mode)
+    rng = np.random.default_rng([scenario.seed, eye, 0xC2])
+    world.step(0.1)
+    results = []
+    for k in range(per_eye):
+        target, goal = simulated_click(world, rng)
+        operator_preposition(world, target, rng, (0.4e-3, 1.0e-3))
+        r = run_operator_trial(world, model, goal, eye * per_eye + k, rng, target_m=target)
         results.append(r)
         if progress:
             progress(r)
@@ -283,9 +308,10 @@ def summarize(trials: list[dict], wall_s: float) -> dict:
         "duration_mpc_s": _stats(t["duration_s"] for t in mpc),
         "duration_no_mpc_s": _stats(t["duration_s"] for t in no_mpc),
         "contact_overshoot_um": _stats(t["contact_overshoot_um"] for t in trials),
-        "contact_delay_s": _stats(t["contact_delay_s"] for t in trials),
-        "contact_detected_early": sum(t["contact_detected_early"] for t in trials),
+        "contact_delay_s": _stats(t.get("contact_delay_s") for t in trials),
+        "contact_detected_early": sum(t.get("contact_detected_early", False) for t in trials),
         "puncture_overshoot_dz_um": _stats(dz),
+        "mode": trials[0].get("mode", "autonomous") if trials else "autonomous",
         "realtime_factor": sim_s / wall_s if wall_s > 0 else None,
         "wall_s": wall_s,
     }
@@ -304,34 +330,36 @@ def write_campaign(trials: list[dict], summary: dict, out: Path) -> None:
 
 
 def _eye_job(args):
-    scenario, eye, per_eye, mpc_from, threads = args
+    scenario, eye, per_eye, mpc_from, threads, mode = args
     import torch
 
     torch.set_num_threads(threads)
-    return run_eye(scenario, eye, per_eye, mpc_from, progress=_print_trial)
+    return run_eye(scenario, eye, per_eye, mpc_from, progress=_print_trial, mode=mode)
 
 
 def _print_trial(r: dict) -> None:
     xy = "-" if r["xy_error_um"] is None else f"{r['xy_error_um']:.1f}"
-    print(f"trial {r['trial'] + 1:2d} eye {r['eye_seed']} {'MPC' if r['mpc'] else 'no-MPC'}: {r['outcome']}"
+    kind = r.get("mode") or ("MPC" if r["mpc"] else "no-MPC")
+    print(f"trial {r['trial'] + 1:2d} eye {r['eye_seed']} {kind}: {r['outcome']}"
           f"{' (' + r['message'] + ')' if r['outcome'] != 'hold' else ''}, xy {xy} um, "
           f"RCM max {r['rcm_error_max_um']:.1f} um, {r['duration_s']:.1f} s, "
-          f"{r['sim_s'] / max(r['wall_s'], 1e-9):.2f}x real time", flush=True)
+          f"{r['sim_s'] / max(r.get('wall_s', 0.0), 1e-9):.2f}x real time", flush=True)
 
 
-def run_campaign(scenario: Scenario, eyes: int, per_eye: int, mpc: str, jobs: int, out: Path) -> dict:
-    """``mpc``: ``paper`` (first half without MPC), ``all`` or ``none``."""
+def run_campaign(scenario: Scenario, eyes: int, per_eye: int, mpc: str, jobs: int, out: Path,
+                 mode: str = "autonomous") -> dict:
+    """``mpc``: ``paper`` (first half without MPC), ``all`` or ``none``; ``mode``: autonomous, assisted, freehand."""
     n = eyes * per_eye
     mpc_from = {"paper": n // 2, "all": 0, "none": n}[mpc]
     wall0 = time.perf_counter()
-    jobs_args = [(scenario, e, per_eye, mpc_from, max(1, 2 // max(jobs, 1))) for e in range(eyes)]
+    jobs_args = [(scenario, e, per_eye, mpc_from, max(1, 2 // max(jobs, 1)), mode) for e in range(eyes)]
     if jobs > 1:
         import multiprocessing as mp
 
         with mp.get_context("spawn").Pool(jobs) as pool:
             per = pool.map(_eye_job, jobs_args)
     else:
-        per = [run_eye(scenario, e, per_eye, mpc_from, progress=_print_trial) for e in range(eyes)]
+        per = [run_eye(scenario, e, per_eye, mpc_from, progress=_print_trial, mode=mode) for e in range(eyes)]
     trials = sorted((t for eye in per for t in eye), key=lambda t: t["trial"])
     summary = summarize(trials, time.perf_counter() - wall0)
     write_campaign(trials, summary, out)

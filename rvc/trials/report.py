@@ -28,7 +28,7 @@ ROWS = [("placement error xy, um", "xy_error_um"), ("max RCM error, um", "rcm_er
         ("contact overshoot, um", "contact_overshoot_um"), ("puncture overshoot Dz, um", "puncture_overshoot_dz_um")]
 
 
-def _load(folder: Path):
+def load_campaign(folder: Path):
     summary = json.loads((folder / "summary.json").read_text())
     trials = [json.loads(x) for x in (folder / "trials.jsonl").read_text().splitlines() if x.strip()]
     recordings = {}
@@ -52,7 +52,7 @@ def _true_contact_t(rec: dict) -> float | None:
     return next((g["t"] - t0 for g in rec["truth"] if g.get("contact")), None)
 
 
-def _fmt(d: dict | None) -> str:
+def fmt_stats(d: dict | None) -> str:
     return "-" if not d else f"mean {d['mean']:.1f}, max {d['max']:.1f} (n {d['n']})"
 
 
@@ -64,7 +64,7 @@ def write_report(folder: Path) -> Path:
     import matplotlib.pyplot as plt
 
     folder = Path(folder)
-    summary, trials, recs = _load(folder)
+    summary, trials, recs = load_campaign(folder)
     figs = folder / "figures"
     figs.mkdir(exist_ok=True)
     eyes = sorted({t["eye_seed"] for t in trials})
@@ -143,7 +143,7 @@ def write_report(folder: Path) -> Path:
              f"Simulated {summary['realtime_factor']:.2f} x real time. Every figure is from the simulator's ground truth.",
              "", "| metric | ours | paper |", "| --- | --- | --- |"]
     for label, key in ROWS:
-        lines.append(f"| {label} | {_fmt(summary.get(key))} | {PAPER.get(key, '-')} |")
+        lines.append(f"| {label} | {fmt_stats(summary.get(key))} | {PAPER.get(key, '-')} |")
     lines.append(f"| success | {summary['n_success']} / {summary['n_trials']} | {PAPER['success']} |")
     lines += ["", "## Trials", "", "| trial | eye | MPC | outcome | xy um | RCM max um | duration s | message |",
               "| --- | --- | --- | --- | --- | --- | --- | --- |"]

@@ -1,0 +1,60 @@
+"""Operator models of the comparison study (rvc/trials/operators.py): tremor amplitude,
+minimum-jerk sub-movements, and a modelled surgeon's trial whose reaction delays and
+figures come out of the simulator's truth."""
+
+import numpy as np
+import pytest
+
+from rvc.config import load_scenario
+from rvc.sim.world import SimWorld
+from rvc.trials.campaign import operator_preposition, simulated_click
+from rvc.trials.compare import write_comparison
+from rvc.trials.operators import OperatorModel, Tremor, for_mode, min_jerk, run_operator_trial
+
+
+def test_tremor_has_its_rms_and_physiological_band():
+    tremor = Tremor(182e-6, np.random.default_rng(0))
+    t = np.arange(0, 20, 1e-3)
+    x = np.array([tremor(s) for s in t])
+    assert np.sqrt(np.mean(np.sum(x**2, axis=1))) == pytest.approx(182e-6, rel=0.15)
+    spectrum = np.abs(np.fft.rfft(x[:, 0]))
+    f = np.fft.rfftfreq(len(t), 1e-3)
+    assert 6.0 <= f[np.argmax(spectrum)] <= 12.0
+
+
+def test_cooperative_control_filters_the_tremor_and_modes_are_checked():
+    assert for_mode("assisted").tremor_rms_m == pytest.approx(0.05 * 182e-6)
+    assert for_mode("freehand").tremor_rms_m == pytest.approx(182e-6)
+    with pytest.raises(ValueError, match="operator mode"):
+        OperatorModel("telepathic")
+
+
+def test_minimum_jerk_profile():
+    assert min_jerk(0.0) == 0.0 and min_jerk(1.0) == 1.0 and min_jerk(0.5) == pytest.approx(0.5)
+    assert min_jerk(-1.0) == 0.0 and min_jerk(2.0) == 1.0
+    s = np.linspace(0, 1, 101)
+    assert np.all(np.diff([min_jerk(x) for x in s]) >= 0)
+
+
+@pytest.mark.slow
+def test_assisted_trial_reacts_to_truth_with_human_delays(tmp_path):
+    sc = load_scenario(None)
+    world = SimWorld(sc.with_seed(sc.seed))
+    world.step(0.1)
+    rng = np.random.default_rng(0)
+    target, goal = simulated_click(world, rng)
+    operator_preposition(world, target, rng, (0.4e-3, 1.0e-3))
+    model = for_mode("assisted")
+    r = run_operator_trial(world, model, goal, 0, rng, target_m=target)
+    assert r["outcome"] == "hold" and r["mode"] == "assisted"
+    rows, truth = r["telemetry"], r["truth"]
+    t0 = truth[0]["t"] - rows[0]["t"]
+    punct = next(g["t"] - t0 for g in truth if g["punctured"])
+    hold = r["duration_s"]
+    assert hold - punct >= model.reaction_s - 0.01  # the surgeon stops a reaction time after seeing it
+    assert r["xy_error_um"] is not None and r["rcm_error_max_um"] > 22.0  # no virtual RCM in cooperative mode
+    from rvc.trials.campaign import summarize, write_campaign
+
+    write_campaign([r], summarize([r], 1.0), tmp_path / "assisted")
+    report = write_comparison([tmp_path / "assisted"], tmp_path / "cmp")
+    assert "assisted" in report.read_text() and (tmp_path / "cmp" / "figures" / "I_z_overshoot.png").is_file()
