@@ -192,3 +192,18 @@ def test_pressed_tip_skids_sideways_off_the_vessel_crown_in_proportion_to_the_be
         lateral[skid] = float(st.deflection[:2] @ side)
         bend = st.deflection[2]
     assert abs(lateral[0.6] - lateral[0.0]) == pytest.approx(0.6 * bend, rel=1e-6)
+
+
+def test_a_tip_lifted_out_of_the_tissue_anywhere_is_free_again():
+    eye, vessel, p, axis = _setup()
+    mech = NeedleTissue(eye, EyeConfig(), NeedleConfig())
+    z, t = _lower_to_contact(mech, eye, p, axis)
+    k = np.array([p[0], p[1], z - 10e-6])
+    while mech.state.phase != LUMEN:
+        k = k + STEP * axis
+        t += 1e-3
+        mech.step(k, axis, ZERO, t)
+    far = k + np.array([0.6e-3, 0.6e-3, 0.0])  # away from the entry hole (as a careless reposition would)
+    far[2] = eye.surface_z(far[:2]) + 0.2e-3
+    st = mech.step(far, axis, ZERO, t + 1.0)
+    assert st.phase == FREE and st.vessel == -1

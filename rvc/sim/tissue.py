@@ -40,6 +40,7 @@ from rvc.robot.kinematics import SherKinematics
 from rvc.sim.eye import VEIN, Eye
 
 FREE, CONTACT, TENTING, LUMEN = "free", "contact", "tenting", "lumen"
+LIFTED_M = 50e-6  # a tip this far above the surface is out of the tissue, wherever it left the vessel
 
 
 @dataclass
@@ -166,6 +167,8 @@ class NeedleTissue:
         s.lag = self._release_lag * (1.0 - frac)
         s.dimple_depth = self._release_dimple * (1.0 - frac)
         tip = p - s.lag * n
+        if tip[2] > eye.surface_z(tip[:2]) + LIFTED_M:  # out of the tissue, wherever it left the vessel
+            return self._withdrawn(tip)
         hit = eye.nearest_vessel(tip[:2])
         if hit is None:
             return tip
@@ -175,10 +178,7 @@ class NeedleTissue:
         r_in = max(hit.radius - v.wall_m, 1e-6)
         near_hole = np.linalg.norm(tip - s.puncture_tip) < 4.0 * v.wall_m
         if offset[2] > 0 and radial > hit.radius and near_hole:  # withdrawn back out through the entry hole
-            self._release_contact()
-            s.lag, s.vessel = 0.0, -1
-            self._entered = False
-            return tip
+            return self._withdrawn(tip)
         if s.double_puncture_time is not None:
             return tip  # through the far wall: nothing holds the tip any more
         if radial <= r_in:
@@ -200,6 +200,13 @@ class NeedleTissue:
         return np.array([*(hit.point + held[:2]), zc + held[2]])
 
     # ----------------------------------------------------------------- helpers
+    def _withdrawn(self, tip):
+        """The needle is out of the vessel: free again."""
+        self._release_contact()
+        self.state.lag, self.state.vessel = 0.0, -1
+        self._entered = False
+        return tip
+
     def _side_slope(self, xy, heading) -> float:
         """Surface slope across the needle's heading at ``xy`` (eye frame)."""
         side = 3e-6 * np.array([-heading[1], heading[0]])
