@@ -80,6 +80,7 @@ class Controller:
         self._J_change: float | None = None
         self._error: str | None = None
         self.gamma = getattr(contact, "gamma", self.loop.params.gamma)  # the NCC card's threshold, if it has one
+        self.min_tip_confidence = self.loop.params.min_tip_confidence
         self._seq = 0
         self._snapshot = self._make_snapshot(None)
         self._thread = threading.Thread(target=self._run, name="rvc-controller", daemon=True)

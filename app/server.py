@@ -406,7 +406,7 @@ class Console:
         now = time.perf_counter()
         if s.image is not None and now >= self._feed_due - 0.25 * self._feed_period:  # a little jitter is fine
             self._feed_due = max(self._feed_due + self._feed_period, now - self._feed_period)
-            min_conf = self.controller.loop.params.min_tip_confidence
+            min_conf = self.controller.min_tip_confidence
             self.feed.image = draw_overlay(s.image, s.record, s.plan_p, min_conf, _status_line(s))
             self.feed_frames += 1
         self._announce(s)
@@ -517,8 +517,10 @@ def readout_html(s: Snapshot, gamma: float, frames: int, click_ms: float | None)
 
 
 def serve(scenario, host: str = "127.0.0.1", port: int = 8080, allow_remote: bool = False,
-          passcode: str | None = None, detectors=real_detectors, feed_fps: float = 30.0) -> Console:
-    """Check the host policy and the port, start the controller and the console, print the URL."""
+          passcode: str | None = None, detectors=real_detectors, feed_fps: float = 30.0,
+          replay: Path | None = None) -> Console:
+    """Check the host policy and the port, start the controller (or the replay of a recorded
+    trial) and the console, print the URL."""
     if passcode is not None and not passcode.strip():
         raise ConsoleError("--passcode must not be empty")
     if not 1.0 <= feed_fps <= 120.0:
@@ -527,7 +529,12 @@ def serve(scenario, host: str = "127.0.0.1", port: int = 8080, allow_remote: boo
     check_port_free(host, port)
     if passcode is None and not is_loopback(host):
         passcode = secrets.token_urlsafe(6)
-    controller = Controller(scenario, detectors)
+    if replay is not None:
+        from app.replay import ReplayController
+
+        controller = ReplayController(scenario, replay)
+    else:
+        controller = Controller(scenario, detectors)
     controller.start()
     try:
         console = Console(controller, host, port, passcode, feed_fps)

@@ -406,7 +406,7 @@ def _console(args) -> int:
     from app.server import serve
 
     console = serve(load_scenario(args.scenario), args.host, args.port, args.allow_remote, args.passcode,
-                    feed_fps=args.feed_fps)
+                    feed_fps=args.feed_fps, replay=Path(args.replay) if args.replay else None)
     try:
         while True:
             time.sleep(1.0)
@@ -513,6 +513,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                     "required: default a random one, printed)")
     o.add_argument("--feed-fps", type=float, default=30.0, help="most feed frames per second pushed to browsers "
                                                                "(lower it for slow browsers, e.g. software WebGL)")
+    o.add_argument("--replay", default=None, help="replay a recorded trial (D/recordings/trial_NN.json from rvc trials; "
+                                                  "its video, telemetry and eye) instead of running the simulator")
     o.set_defaults(func=_console)
 
     b = sub.add_parser("bench", help="time the hot paths")

@@ -66,6 +66,7 @@ class ProcedureLoop:
         self._estopped = False
         self._history: deque = deque(maxlen=400)  # encoder readings for interpolation at frame times
         self._last_frame_t: float | None = None
+        self.last_frame = None  # the newest processed camera frame (recordings)
         self._qd_sent = np.zeros(5)
         self._last_tip = None
         self._ncc = None
@@ -198,6 +199,7 @@ class ProcedureLoop:
         if frame is None or (self._last_frame_t is not None and frame.t <= self._last_frame_t):
             return None
         self._last_frame_t = frame.t
+        self.last_frame = frame
         js = self._read()
         with self._lock:
             request = self._requests.popleft() if self._requests else None

@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
+import cv2
 import numpy as np
 
 from rvc.config import Scenario
@@ -100,8 +101,11 @@ def operator_preposition(world: SimWorld, target: np.ndarray, rng: np.random.Gen
 class TrialRecorder:
     """Ground truth sampled every control tick: the trial's metrics."""
 
-    def __init__(self, world: SimWorld, loop: ProcedureLoop, target_m: np.ndarray | None = None):
+    def __init__(self, world: SimWorld, loop: ProcedureLoop, target_m: np.ndarray | None = None,
+                 video: Path | None = None):
         self.world, self.loop = world, loop
+        self.video = None if video is None else cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 30,
+                                                                (640, 480))
         self.target_m = target_m  # the clicked vein point (eye at rest), to score the landing against
         self.contact_goal_px = None  # where that point was in the image at the true contact
         self.rcm_max = 0.0
@@ -138,6 +142,12 @@ class TrialRecorder:
 
     def frame(self) -> None:
         self.truth_rows.append(self.world.truth().as_json())
+        if self.video is not None and self.loop.last_frame is not None:
+            self.video.write(cv2.cvtColor(self.loop.last_frame.image, cv2.COLOR_RGB2BGR))
+
+    def close(self) -> None:
+        if self.video is not None:
+            self.video.release()
 
 
 def _stop_time(loop: ProcedureLoop, name: str) -> float | None:
@@ -145,13 +155,14 @@ def _stop_time(loop: ProcedureLoop, name: str) -> float | None:
 
 
 def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int,
-              on_frame: Callable[[ProcedureLoop], None] | None = None, target_m: np.ndarray | None = None) -> dict:
+              on_frame: Callable[[ProcedureLoop], None] | None = None, target_m: np.ndarray | None = None,
+              video: Path | None = None) -> dict:
     """One cannulation from the three clicks to the hold (or a safe stop), then retract.
     ``on_frame`` is called after every processed frame (the fault campaign injects from it).
     The landing is scored against the clicked pixel, or, given the clicked vein point
     ``target_m``, against where that point is in the image at contact (the eye or the
-    microscope may have moved)."""
-    rec = TrialRecorder(world, loop, target_m)
+    microscope may have moved).  ``video``: an .mp4 of every processed frame is written there."""
+    rec = TrialRecorder(world, loop, target_m, video)
     damage_before = len(world.truth().damage)
     loop.events.clear()
     loop.records.clear()
@@ -178,6 +189,7 @@ def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int,
         loop.request("stop")
         loop.run(advance, world.clock.now, lambda lp: lp.state.phase in done, 1.0)
     loop.run(advance, world.clock.now, lambda lp: False, 0.3)  # let the stop settle: the overshoot is measured at rest
+    rec.close()
     wall = time.perf_counter() - wall0
     g = world.truth()
     final_kin = world.tip_pose.translation.copy()
@@ -241,9 +253,10 @@ def _eye_world(scenario: Scenario, eye: int) -> SimWorld:
 
 def run_eye(scenario: Scenario, eye: int, per_eye: int, mpc_from: int, detectors: Callable = real_detectors,
             params: ProcedureParams | None = None, progress: Callable[[dict], None] | None = None,
-            mode: str = "autonomous") -> list[dict]:
+            mode: str = "autonomous", video_dir: Path | None = None) -> list[dict]:
     """``per_eye`` trials back to back on eye number ``eye``; trials ``>= mpc_from`` (campaign-wide index) use MPC.
-    ``mode`` ``assisted`` or ``freehand``: the modelled surgeon performs them (:mod:`rvc.trials.operators`)."""
+    ``mode`` ``assisted`` or ``freehand``: the modelled surgeon performs them (:mod:`rvc.trials.operators`).
+    ``video_dir``: each autonomous trial's video goes to ``trial_NN.mp4`` there."""
     world = _eye_world(scenario, eye)
     if mode != "autonomous":
         return _run_operator_eye(world, scenario, eye, per_eye, mode, progress)
@@ -260,7 +273,8 @@ def run_eye(scenario: Scenario, eye: int, per_eye: int, mpc_from: int, detectors
         loop.params = base if mpc else dataclasses.replace(base, **NO_MPC_PARAMS)
         target, goal = simulated_click(world, rng)
         operator_preposition(world, target, rng, (0.4e-3, 1.0e-3) if mpc else (0.15e-3, 0.4e-3))
-        r = run_trial(world, loop, goal, index, target_m=target)
+        video = None if video_dir is None else Path(video_dir) / f"trial_{index:02d}.mp4"
+        r = run_trial(world, loop, goal, index, target_m=target, video=video)
         results.append(r)
         if progress:
             progress(r)
@@ -330,11 +344,11 @@ def write_campaign(trials: list[dict], summary: dict, out: Path) -> None:
 
 
 def _eye_job(args):
-    scenario, eye, per_eye, mpc_from, threads, mode = args
+    scenario, eye, per_eye, mpc_from, threads, mode, video_dir = args
     import torch
 
     torch.set_num_threads(threads)
-    return run_eye(scenario, eye, per_eye, mpc_from, progress=_print_trial, mode=mode)
+    return run_eye(scenario, eye, per_eye, mpc_from, progress=_print_trial, mode=mode, video_dir=video_dir)
 
 
 def _print_trial(r: dict) -> None:
@@ -352,14 +366,16 @@ def run_campaign(scenario: Scenario, eyes: int, per_eye: int, mpc: str, jobs: in
     n = eyes * per_eye
     mpc_from = {"paper": n // 2, "all": 0, "none": n}[mpc]
     wall0 = time.perf_counter()
-    jobs_args = [(scenario, e, per_eye, mpc_from, max(1, 2 // max(jobs, 1)), mode) for e in range(eyes)]
+    video_dir = Path(out) / "recordings"
+    video_dir.mkdir(parents=True, exist_ok=True)
+    jobs_args = [(scenario, e, per_eye, mpc_from, max(1, 2 // max(jobs, 1)), mode, video_dir) for e in range(eyes)]
     if jobs > 1:
         import multiprocessing as mp
 
         with mp.get_context("spawn").Pool(jobs) as pool:
             per = pool.map(_eye_job, jobs_args)
     else:
-        per = [run_eye(scenario, e, per_eye, mpc_from, progress=_print_trial, mode=mode) for e in range(eyes)]
+        per = [run_eye(*a[:4], progress=_print_trial, mode=mode, video_dir=video_dir) for a in jobs_args]
     trials = sorted((t for eye in per for t in eye), key=lambda t: t["trial"])
     summary = summarize(trials, time.perf_counter() - wall0)
     write_campaign(trials, summary, out)

@@ -1,0 +1,164 @@
+"""Replay of a recorded trial in the console (issue 6, part 5): ``rvc console --replay
+D/recordings/trial_NN.json``.
+
+:class:`ReplayController` stands in for the live :class:`~app.controller.Controller`:
+it plays the trial's video (``trial_NN.mp4`` beside the telemetry, when there is one)
+at the camera rate with the recorded telemetry (tip, goal, phase, NCC, puncture
+probability, RCM error, joints) and the ground truth, in a loop, and shows the eye the
+trial was run on in the 3D view.  Nothing can be controlled: every operator action is
+refused with a message, and nothing moves.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from app.controller import PROCEDURE, Snapshot
+from rvc.config import Scenario
+from rvc.procedure.navigation import Phase, ProcedureParams, rcm_from_tip
+from rvc.sim.world import SimWorld
+
+FRAME_S = 1 / 30
+PROCEDURE_NAMES = {p.value for p in PROCEDURE}
+PAUSE_S = 2.0  # on the last frame before the replay starts again
+
+
+class ReplayError(ValueError):
+    pass
+
+
+def load_recording(path: Path) -> tuple[dict, dict]:
+    """The recording (telemetry, truth) and its trial line from the campaign's ``trials.jsonl``."""
+    path = Path(path)
+    if not path.is_file():
+        raise ReplayError(f"{path}: no such recording (expected D/recordings/trial_NN.json from rvc trials)")
+    try:
+        rec = json.loads(path.read_text())
+        rows = rec["telemetry"]
+        trial_no = rec["trial"]
+    except (ValueError, KeyError, TypeError) as e:
+        raise ReplayError(f"{path}: not a trial recording ({type(e).__name__}: {e})") from None
+    if not rows:
+        raise ReplayError(f"{path}: the recording has no frames")
+    if "q" not in rows[0]:
+        raise ReplayError(f"{path}: not an autonomous trial (operator-model recordings have no robot telemetry)")
+    trials = path.parent.parent / "trials.jsonl"
+    trial = next((t for t in (json.loads(x) for x in trials.read_text().splitlines() if x.strip())
+                  if t.get("trial") == trial_no), None) if trials.is_file() else None
+    if trial is None:
+        raise ReplayError(f"{trials}: no line for trial {trial_no} (the campaign folder is incomplete)")
+    return rec, trial
+
+
+class ReplayController:
+    """Plays a recording as the console's snapshots (same reader API as the live controller)."""
+
+    def __init__(self, scenario: Scenario, recording: Path):
+        self.recording, self.trial = load_recording(recording)
+        self.world = SimWorld(scenario.with_seed(int(self.trial["eye_seed"])))
+        self.rows = self.recording["telemetry"]
+        self.truth = self.recording.get("truth") or []
+        self.frames = self._read_video(Path(recording).with_suffix(".mp4"))
+        self.min_tip_confidence = ProcedureParams().min_tip_confidence
+        self.gamma = ProcedureParams().gamma
+        self._cond = threading.Condition()
+        self._stop = threading.Event()
+        self._seq = 0
+        self._rcm = self._rcm_point()
+        active = [r["phase"] in PROCEDURE_NAMES for r in self.rows]
+        self._trail_until = np.cumsum(active)  # how many trail points up to each frame
+        self._trail = np.array([r["tip_m"] for r, a in zip(self.rows, active) if a]).reshape(-1, 3)
+        rcm = [r.get("rcm_error_um") for r in self.rows]
+        self._rcm_max = list(np.maximum.accumulate([-np.inf if x is None else x for x in rcm]))
+        self._events = [(r["t"], r["event"], r["message"]) for r in self.rows if r.get("event")]
+        self._events_until = np.cumsum([bool(r.get("event")) for r in self.rows])
+        self._started = next((r["t"] for r in self.rows if r.get("event") == "start"), None)
+        self._snapshot = self._make(0)
+        self._thread = threading.Thread(target=self._run, name="rvc-replay", daemon=True)
+
+    @staticmethod
+    def _read_video(path: Path) -> list[np.ndarray]:
+        if not path.is_file():
+            return []
+        cap, out = cv2.VideoCapture(str(path)), []
+        while True:
+            ok, f = cap.read()
+            if not ok:
+                break
+            out.append(cv2.cvtColor(f, cv2.COLOR_BGR2RGB))
+        cap.release()
+        return out
+
+    def _rcm_point(self) -> np.ndarray | None:
+        """The RCM point as the loop set it at Start: 2 cm up the tool axis from the tip."""
+        row = next((r for r in self.rows if r["phase"] in PROCEDURE_NAMES), None)
+        if row is None:
+            return None
+        pose = self.world.kin.tip_pose(np.asarray(row["q"], float))
+        return rcm_from_tip(pose.translation, pose.rotation[:, 2], ProcedureParams())
+
+    def _make(self, i: int) -> Snapshot:
+        r = self.rows[i]
+        q = np.asarray(r["q"], float)
+        pose = self.world.kin.tip_pose(q)
+        pts, _ = self.world.kin.needle_centerline(q)
+        rcm_max = self._rcm_max[i]
+        self._seq += 1
+        return Snapshot(
+            seq=self._seq, image=self.frames[i] if i < len(self.frames) else None, record=r, phase=Phase(r["phase"]),
+            message=f"replay of trial {self.trial['trial'] + 1}: {r['message']}", goal_px=tuple(r["goal_px"]) if r.get("goal_px") else None,
+            rcm_m=self._rcm, tool_axis=pose.rotation[:, 2].copy(), plan_p=None, q=q, needle=pts,
+            trail=self._trail[: self._trail_until[i]], sim_t=r["t"],
+            elapsed_s=None if self._started is None else r["t"] - self._started, rtf=1.0,
+            rcm_max_um=None if not np.isfinite(rcm_max) else float(rcm_max), jacobian_change=None,
+            truth_phase=self.truth[i]["phase"] if i < len(self.truth) else "",
+            events=tuple(self._events[: self._events_until[i]]))
+
+    # ---------------------------------------------------- controller reader API
+    def start(self) -> None:
+        self._thread.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2.0)
+
+    def snapshot(self) -> Snapshot:
+        return self._snapshot
+
+    def wait_snapshot(self, after_seq: int, timeout: float) -> Snapshot:
+        with self._cond:
+            self._cond.wait_for(lambda: self._snapshot.seq > after_seq or self._stop.is_set(), timeout)
+            return self._snapshot
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            for i in range(len(self.rows)):
+                if self._stop.is_set():
+                    return
+                snap = self._make(i)
+                with self._cond:
+                    self._snapshot = snap
+                    self._cond.notify_all()
+                time.sleep(FRAME_S)
+            self._stop.wait(PAUSE_S)
+
+    # ------------------------------------------- operator actions: none in a replay
+    def _refuse(self, *_args) -> None:
+        raise ValueError("this is a replay of a recorded trial: nothing can be controlled")
+
+    set_goal = set_rcm = _refuse
+
+    def request(self, name: str) -> None:
+        """Stop requests (a controlling tab closing) are fine: nothing moves; the rest are refused."""
+        if name not in ("stop", "estop"):
+            self._refuse()
+
+    def estop(self) -> None:
+        """Nothing moves in a replay: the E-stop has nothing to stop."""
