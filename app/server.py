@@ -19,6 +19,7 @@ import time
 import xml.etree.ElementTree as ET
 from collections import deque
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import viser
