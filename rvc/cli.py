@@ -245,7 +245,9 @@ def _tune(args) -> int:
 
 
 def _eval_contact(args) -> dict:
-    from rvc.perception.contact_tune import drop_curve, score
+    from rvc.perception.contact_tune import drop_curve, first_detection, score, score_detections, slide_detection
+    from rvc.perception.tip_detector import TipDetector
+    from rvc.procedure.navigation import ProcedureParams
     from rvc.sim.datasets import HELDOUT_SEEDS
 
     if not CONTACT_CARD.is_file():
@@ -253,11 +255,19 @@ def _eval_contact(args) -> dict:
     card = json.loads(CONTACT_CARD.read_text())
     seqs = _contact_sequences(load_scenario(args.scenario), args.n, HELDOUT_SEEDS, args.start)
     curves = [drop_curve(s, card["template_px"], card["roi_px"]) for s in seqs]
+    ncc = [first_detection(c, card["gamma"]) for c in curves]
+    tip = TipDetector(reacquire_below=0.05)
+    slide_px = ProcedureParams().contact_slide_px
+    slide = [slide_detection(s, tip, slide_px) for s in seqs]
+    either = [min((k for k in pair if k is not None), default=None) for pair in zip(ncc, slide)]
     result = {"kind": "contact", "roi_centre": "true tip pixel (the tip detector is scored by rvc eval tip)",
-              **score(curves, seqs, card["gamma"])}
-    o = result["overshoot_um"] or {"mean": float("nan"), "max": float("nan")}
-    print(f"contact: {result['detected']}/{result['n']} detected, {result['early']} early, {result['missed']} missed; "
-          f"overshoot mean {o['mean']:.0f} um, max {o['max']:.0f} um (paper: 39 / 82)")
+              **score(curves, seqs, card["gamma"]),
+              "tip_slide": {"threshold_px": slide_px, "tip": "shipped tip network", **score_detections(slide, seqs)},
+              "either": score_detections(either, seqs)}
+    for name, r in (("NCC", result), ("tip slide", result["tip_slide"]), ("either (the procedure)", result["either"])):
+        o = r["overshoot_um"] or {"mean": float("nan"), "max": float("nan")}
+        print(f"contact by {name}: {r['detected']}/{r['n']} detected, {r['early']} early, {r['missed']} missed; "
+              f"overshoot mean {o['mean']:.0f} um, max {o['max']:.0f} um (paper: 39 / 82)")
     return result
 
 

@@ -3,6 +3,7 @@
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
 from rvc.perception.contact_tune import first_detection, score, tune_gamma
 from rvc.types import Frame
@@ -27,3 +28,31 @@ def test_gamma_clears_every_pre_contact_drop_and_scores_the_overshoot():
     assert late["missed"] == 1 and late["detected"] == 1
     early = score(curves, seqs, 0.05)
     assert early["early"] == 1
+
+
+class _SlidingTip:
+    """Tip estimates that stay put while the needle descends and slide 0.4 px per frame after ``contact``."""
+
+    def __init__(self, contact):
+        self.contact, self.k = contact, 0
+
+    def reset(self):
+        self.k = 0
+
+    def detect(self, frame):
+        from rvc.types import TipEstimate
+
+        u = 300.0 + 0.4 * max(self.k - self.contact, 0)
+        self.k += 1
+        return TipEstimate(u, 200.0, 0.9, frame.t)
+
+
+def test_tip_slide_cue_is_scored_in_micrometres_past_the_true_contact():
+    from rvc.perception.contact_tune import score_detections, slide_detection
+
+    seqs = [_seq(60, 30)]
+    k = slide_detection(seqs[0], _SlidingTip(30), threshold_px=2.5)
+    assert k is not None and 30 < k <= 30 + 14  # 2.5 px at 0.4 px per frame, plus the medians' lag
+    r = score_detections([k], seqs)
+    assert r["detected"] == 1 and r["overshoot_um"]["max"] == pytest.approx((k - 30) * 5.0)
+    assert score_detections([None, 10], [seqs[0], _seq(40, 20)])["missed"] == 1

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from rvc.perception.contact import NccContactDetector
+from rvc.perception.tip_motion import CONTACT_WINDOW_M, UnexplainedTipMotion
 
 
 def drop_curve(seq, template_px: int, roi_px: int) -> np.ndarray:
@@ -33,10 +34,25 @@ def tune_gamma(curves, sequences, margin: float = 0.01) -> float:
 
 
 def score(curves, sequences, gamma: float) -> dict:
-    """Detections, early triggers and overshoot (um of travel past the true contact)."""
+    """Detections, early triggers and overshoot (um of travel past the true contact) at ``gamma``."""
+    return {"gamma": gamma, **score_detections([first_detection(c, gamma) for c in curves], sequences)}
+
+
+def slide_detection(seq, tip_detector, threshold_px: float) -> int | None:
+    """First frame at which the tip-slide cue (rvc.perception.tip_motion) fires on ``tip_detector``'s
+    estimates; the sequences only lower along Z, so no XY travel is there to explain."""
+    cue = UnexplainedTipMotion(threshold_px, window_m=CONTACT_WINDOW_M)
+    tip_detector.reset()
+    for i, frame in enumerate(seq.frames):
+        if cue.update(tip_detector.detect(frame), [0.0, 0.0, seq.z_m[i]], np.zeros((2, 2)), seq.z_m[0] - seq.z_m[i]).fired:
+            return i
+    return None
+
+
+def score_detections(firsts, sequences) -> dict:
+    """Detections, early triggers and overshoot of a detector that first fired on frame ``firsts[i]`` (or None)."""
     over, delay, early, missed = [], [], 0, 0
-    for c, s in zip(curves, sequences):
-        k = first_detection(c, gamma)
+    for k, s in zip(firsts, sequences):
         if k is None:
             missed += 1
             continue
@@ -46,5 +62,5 @@ def score(curves, sequences, gamma: float) -> dict:
         over.append((s.contact_z_m - s.z_m[k]) * 1e6)
         delay.append(s.frames[k].t - s.frames[s.contact_index].t)
     stats = lambda v: {"mean": float(np.mean(v)), "max": float(np.max(v))} if v else None  # noqa: E731
-    return {"gamma": gamma, "n": len(sequences), "detected": len(over), "early": early, "missed": missed,
+    return {"n": len(sequences), "detected": len(over), "early": early, "missed": missed,
             "overshoot_um": stats(over), "delay_s": stats(delay)}

@@ -25,6 +25,8 @@ import numpy as np
 
 from rvc.types import TipEstimate
 
+CONTACT_WINDOW_M = 40e-6  # the contact cue compares the tip with where it was this much lowering earlier
+
 
 @dataclass(frozen=True)
 class MotionReading:

@@ -31,7 +31,7 @@ from rvc.control.rcm_trajectory import RcmTrajectoryOptimizer, Trajectory, rcm_e
 from rvc.control.tracker import TrajectoryTracker
 from rvc.interfaces import ContactDetector, Microscope, PunctureDetector, Robot, TipDetector
 from rvc.perception.retina_motion import RetinaMotion
-from rvc.perception.tip_motion import UnexplainedTipMotion
+from rvc.perception.tip_motion import CONTACT_WINDOW_M, UnexplainedTipMotion
 from rvc.procedure import navigation as nav
 from rvc.procedure.safety import SafetyLimits, SafetyMonitor
 from rvc.robot.kinematics import SherKinematics
@@ -50,7 +50,7 @@ class ProcedureLoop:
         self.robot, self.camera = robot, camera
         self.tip_detector, self.contact_detector, self.puncture_detector = tip, contact, puncture
         self.params = params or nav.ProcedureParams()
-        self.slide_detector = UnexplainedTipMotion(self.params.contact_slide_px, window_m=40e-6)
+        self.slide_detector = UnexplainedTipMotion(self.params.contact_slide_px, window_m=CONTACT_WINDOW_M)
         self.kin = kin or SherKinematics()
         self.optimizer = optimizer or RcmTrajectoryOptimizer(n_traj=self.params.n_traj)
         self.tracker = TrajectoryTracker(self.kin)
