@@ -59,10 +59,10 @@ class ProcedureParams:
     contact_settle_s: float = 0.1  # pause between contact and insertion
     max_lowering_m: float = 3.0e-3  # no contact within this much lowering -> abort
     max_insertion_m: float = 150e-6  # hard cap on insertion past contact (never reaches the far wall)
-    # the tip network's peak mass (models/tip_net.md, run 3): in campaign trials that reached the hold, frames
-    # scoring 0.3-0.5 were off by 2.8-3.3 px (median) and those over 0.5 by 1.9-2.2 px, while below 0.3 they
-    # were off by 5-20 px (the blurred needle's shadow); servoing on those walked the needle away for a minute
-    min_tip_confidence: float = 0.3
+    # the tip network's peak mass (models/tip_net.md, run 3): frames below 0.3 were off by 5-20 px (median) in a
+    # site that never aligned, but at 0.3 most trials that reached the hold at 0.1 stopped on a lost tip; the
+    # alignment judges a median of frames, robust to the outliers 0.1 lets through, and gives up after 60 s
+    min_tip_confidence: float = 0.1
     broyden_min_confidence: float = 0.5  # Broyden updates only from estimates at least this confident
     tip_lost_s: float = 0.5  # tip unseen this long while servoing -> abort
     time_limit_s: float = 180.0
