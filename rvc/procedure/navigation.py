@@ -58,7 +58,9 @@ class ProcedureParams:
     settle_frames: int = 5  # frames whose median tip pixel judges the alignment (robust to outliers)
     contact_settle_s: float = 0.1  # pause between contact and insertion
     max_lowering_m: float = 3.0e-3  # no contact within this much lowering -> abort
-    max_insertion_m: float = 150e-6  # hard cap on insertion past contact (never reaches the far wall)
+    # hard cap on insertion past contact: the deepest tenting (60 um of forward cut) along a needle ~30 degrees
+    # down is ~70 um; in campaigns the far wall gave 22-60 um past the puncture, 92-156 um past the insertion start
+    max_insertion_m: float = 100e-6
     # the tip network's peak mass (models/tip_net.md, run 3): frames below 0.3 were off by 5-20 px (median) in a
     # site that never aligned, but at 0.3 most trials that reached the hold at 0.1 stopped on a lost tip; the
     # alignment judges a median of frames, robust to the outliers 0.1 lets through, and gives up after 60 s
@@ -316,12 +318,12 @@ def _contact(state: NavState, obs: Observation, params: ProcedureParams):
     if obs.t - state.phase_t < params.contact_settle_s:
         return state, Command()
     wp = state.contact_xyz + params.max_insertion_m * obs.tip_axis
-    return _move(_enter(state, Phase.INSERT, obs.t, "insert"), wp, params.insert_speed_m_s, start_puncture=True)
+    return _move(_enter(state, Phase.INSERT, obs.t, "insert", message=""), wp, params.insert_speed_m_s, start_puncture=True)
 
 
 def _insert(state: NavState, obs: Observation, params: ProcedureParams):
     if obs.puncture:
-        return _enter(state, Phase.PUNCTURE, obs.t, "puncture", waypoint=None), Command("stop")
+        return _enter(state, Phase.PUNCTURE, obs.t, "puncture", waypoint=None, message=""), Command("stop")
     if obs.motion_done and obs.t - state.phase_t > 0.5:
         return abort(state, obs.t, f"insertion cap of {params.max_insertion_m * 1e6:.0f} um reached "
                                     "without a detected puncture")

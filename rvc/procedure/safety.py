@@ -42,7 +42,7 @@ class SafetyLimits:
     tip_speed_m_s: float = 1.5e-3  # the fastest phase (alignment) plans 0.5 mm/s
     velocity_fraction: float = 1.0  # of the URDF joint velocity limits
     accel_per_s: float = 20.0  # joint accelerations, in velocity limits per second (0 -> full in 50 ms)
-    insertion_cap_m: float = 180e-6  # past the contact point along the tool axis
+    insertion_cap_m: float = 130e-6  # past the contact point along the tool axis (the navigation's own cap: 100 um)
     lowering_cap_m: float = 3.5e-3  # below the point where lowering started
     joint_margin_s: float = 0.05  # a joint may not reach its travel limit within this time at the command
     stale_ticks: int = 12  # control cycles without a fresh encoder reading (48 ms at 250 Hz)
