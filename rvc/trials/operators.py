@@ -17,7 +17,8 @@ perception, reaction and motor control:
   ``overshoot`` of the seen error and followed by a ``hesitation_s`` pause (the paper:
   "hesitation and overshoot"), with a hand-eye model of the image that is off by
   ``handeye_gain`` and ``handeye_deg`` (assumption), until the tip is seen within
-  ``aligned_px`` of the goal; lowering and insertion at a steady human pace;
+  ``aligned_px`` of the goal; lowering and insertion at a steady human pace, giving up
+  when no puncture is seen within ``give_up_insert_m`` of insertion (assumption);
 * **tremor**: physiological tremor, band-limited to 6-12 Hz, ``tremor_um`` RMS of the
   tip's 3D displacement (PHYSICS.md: about 200 um mean amplitude, 182 um RMS).
 
@@ -65,6 +66,7 @@ class OperatorModel:
     max_submoves: int = 12
     lower_speed_m_s: float = 0.15e-3
     insert_speed_m_s: float = 0.15e-3
+    give_up_insert_m: float = 0.3e-3  # no puncture seen after this much insertion: the surgeon stops
     tremor_um: float = 182.0
     assisted_tremor_share: float = 0.05
     pedal_gain: float = 0.5
@@ -161,7 +163,7 @@ def run_operator_trial(world: SimWorld, model: OperatorModel, goal_px, index: in
     goal = np.asarray(goal_px, float) + rng.normal(0, model.perception_px, 2)  # where the surgeon sees the goal
     rot = np.radians(rng.normal(0, model.handeye_deg))
     skew = (1 + rng.normal(0, model.handeye_gain)) * np.array([[np.cos(rot), -np.sin(rot)], [np.sin(rot), np.cos(rot)]])
-    phase, next_t, moves = "navigate", t_start + model.reaction_s, 0
+    phase, next_t, moves, insert_from = "navigate", t_start + model.reaction_s, 0, None
     contact_kin = contact_px = contact_goal = puncture_kin = None
     seen_contact_t = seen_puncture_t = hold_t = None
     rcm_max, rows, truth, last_frame = 0.0, [], [], None
@@ -185,8 +187,12 @@ def run_operator_trial(world: SimWorld, model: OperatorModel, goal_px, index: in
             contact_goal = None if target_m is None else project(world.camera_state, (target_m + world.eye_offset(g.t))[None])[0]
             seen_contact_t = world.clock.now() + rng.uniform(*model.contact_seen_s) + model.reaction_s
         if phase == "lower" and seen_contact_t is not None and world.clock.now() >= seen_contact_t:
-            phase = "insert"
+            phase, insert_from = "insert", p.copy()
             hand.steady(t, model.insert_speed_m_s * axis)
+        if phase == "insert" and seen_puncture_t is None and np.linalg.norm(p - insert_from) > model.give_up_insert_m:
+            hand.halt(t)
+            phase = "gave up"
+            break
         if puncture_kin is None and g.punctured:
             puncture_kin = p.copy()
             release = world.eye.vessels[world.tissue.state.vessel].release_s
@@ -209,8 +215,10 @@ def run_operator_trial(world: SimWorld, model: OperatorModel, goal_px, index: in
     xy_um = None if contact_px is None else float(np.linalg.norm(contact_px - aim) / g.px_per_mm * 1e3)
     result = {
         "trial": index, "eye_seed": world.scenario.seed, "mode": model.mode, "mpc": False,
-        "outcome": "hold" if phase == "hold" else "timeout",
-        "message": "holding for injection" if phase == "hold" else f"not finished within {TRIAL_LIMIT_S:.0f} s",
+        "outcome": {"hold": "hold", "gave up": "aborted"}.get(phase, "timeout"),
+        "message": {"hold": "holding for injection",
+                    "gave up": f"no puncture seen within {model.give_up_insert_m * 1e6:.0f} um of insertion"}.get(
+            phase, f"not finished within {TRIAL_LIMIT_S:.0f} s"),
         "goal_px": [float(x) for x in goal_px], "xy_error_um": xy_um, "rcm_error_max_um": rcm_max * 1e6,
         "duration_s": (hold_t if hold_t is not None else world.clock.now()) - t_start,
         "contact_overshoot_um": None if contact_kin is None or seen_contact_t is None else float(
