@@ -58,3 +58,17 @@ def test_rejects_bad_parameters():
         UnexplainedTipMotion(0.0, window_m=40e-6)
     with pytest.raises(ValueError, match="tip-motion"):
         UnexplainedTipMotion(9.0, window_m=40e-6, max_jump_px=8.0)
+
+
+def test_an_xy_move_between_lowering_steps_is_explained_by_the_medians_of_the_same_frames():
+    det = _contact()
+    rng = np.random.default_rng(3)
+    xyz = np.array([0.0, 0.0, 1e-3])
+    fired = []
+    for i in range(80):
+        if i == 40:
+            xyz = xyz + np.array([20e-6, 0.0, 0.0])  # a realignment: 2.7 px of image motion the robot made
+        xyz = xyz - np.array([0.0, 0.0, DZ])
+        u = 320.0 + J[0, 0] * xyz[0] + rng.normal(0, 0.3)
+        fired.append(det.update(TipEstimate(u, 240.0, 0.9, i / 30), xyz, J, 1e-3 - xyz[2]).fired)
+    assert not any(fired)

@@ -62,10 +62,10 @@ class UnexplainedTipMotion:
         if not older or older[-1] + 1 < self.k:
             return MotionReading(None, False)
         ref = frames[older[-1] + 1 - self.k: older[-1] + 1]
-        px_ref = np.median([f[0] for f in ref], axis=0)
-        px_now = np.median([f[0] for f in frames[-self.k:]], axis=0)
-        xyz_ref = np.median([f[1] for f in ref], axis=0)
-        rest = px_now - px_ref - np.asarray(J, float) @ (p[:2] - xyz_ref[:2])
+        now = frames[-self.k:]
+        px_ref, px_now = np.median([f[0] for f in ref], axis=0), np.median([f[0] for f in now], axis=0)
+        xy_ref, xy_now = np.median([f[1][:2] for f in ref], axis=0), np.median([f[1][:2] for f in now], axis=0)
+        rest = px_now - px_ref - np.asarray(J, float) @ (xy_now - xy_ref)  # both medians over the same frames
         motion = float(np.linalg.norm(rest))
         self._run = self._run + 1 if self.threshold_px <= motion < self.max_jump_px else 0
         return MotionReading(motion, self._run >= self.consecutive)
