@@ -30,3 +30,8 @@ def test_summary_has_the_design_keys_and_counts_from_truth():
     assert s["n_trials"] == 2 and s["n_success"] == 1 and s["aborted"] == 1
     assert s["puncture_overshoot_dz_um"]["max"] == 8.0 and s["xy_error_um"]["n"] == 1
     assert s["realtime_factor"] == pytest.approx(5.0)
+
+
+def test_compare_refuses_a_folder_that_is_no_campaign(tmp_path, capsys):
+    assert main(["compare", str(tmp_path / "nothing"), "--out", str(tmp_path / "cmp")]) == 2
+    assert "not a campaign folder" in capsys.readouterr().err
