@@ -60,3 +60,10 @@ def test_replay_without_video_and_bad_files(tmp_path):
     bad.write_text("{not json")
     with pytest.raises(ReplayError, match="not a trial recording"):
         ReplayController(load_scenario(None), bad)
+
+
+def test_console_with_a_missing_recording_stops_with_a_message(tmp_path, capsys):
+    from rvc.cli import main
+
+    assert main(["console", "--replay", str(tmp_path / "trial_00.json"), "--port", "8097"]) == 2
+    assert "no such recording" in capsys.readouterr().err
