@@ -56,5 +56,8 @@ def test_assisted_trial_reacts_to_truth_with_human_delays(tmp_path):
     from rvc.trials.campaign import summarize, write_campaign
 
     write_campaign([r], summarize([r], 1.0), tmp_path / "assisted")
+    from rvc.trials.report import write_report
+
+    assert write_report(tmp_path / "assisted").is_file()  # the campaign report takes operator trials too
     report = write_comparison([tmp_path / "assisted"], tmp_path / "cmp")
     assert "assisted" in report.read_text() and (tmp_path / "cmp" / "figures" / "I_z_overshoot.png").is_file()

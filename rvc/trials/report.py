@@ -114,7 +114,7 @@ def write_report(folder: Path) -> Path:
     idx = [t["trial"] + 1 for t in trials]
     cols = ["tab:blue" if t["mpc"] else "tab:orange" for t in trials]
     fig, axes = plt.subplots(2, 3, figsize=(13, 6.5))
-    val = lambda k: [np.nan if t[k] is None else t[k] for t in trials]  # noqa: E731
+    val = lambda k: [np.nan if t.get(k) is None else t[k] for t in trials]  # noqa: E731 (operator trials lack some)
     panels = [("K  final xy error, um", val("xy_error_um"), 16.0), ("M  max RCM error, um", val("rcm_error_max_um"), 22.0),
               ("N  contact overshoot, um", val("contact_overshoot_um"), 82.0)]
     for ax, (title, v, paper_max) in zip(axes[0], panels):
