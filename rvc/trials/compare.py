@@ -64,8 +64,8 @@ def write_comparison(folders: list[Path], out: Path) -> Path:
     for ax, (mode, _, trials, recs) in zip(axes[0], runs):
         for t in trials:
             rec = recs.get(t["trial"])
-            if rec:
-                uv = np.array([r["tip_px"] for r in rec["telemetry"]]) - np.asarray(t["goal_px"])
+            if rec and rec.get("truth"):
+                uv = np.array([g["tip_px"] for g in rec["truth"]]) - np.asarray(t["goal_px"])  # the true tip
                 ax.plot(uv[:, 0], uv[:, 1], lw=0.7)
         ax.plot(0, 0, "kx")
         ax.set_title(mode)
@@ -118,13 +118,13 @@ def write_comparison(folders: list[Path], out: Path) -> Path:
 
     rows = [("success", lambda s: f"{s['n_success']} / {s['n_trials']}"),
             ("placement error, um", lambda s: fmt_stats(s["xy_error_um"])),
-            ("|Dz| after puncture, um", lambda s: fmt_stats(s["puncture_overshoot_dz_um"])),
+            ("Z overshoot after puncture (abs Dz), um", lambda s: fmt_stats(s["puncture_overshoot_dz_um"])),
             ("duration, s", lambda s: fmt_stats(s["duration_s"])), ("max RCM error, um", lambda s: fmt_stats(s["rcm_error_um"])),
             ("double punctures", lambda s: str(s["double_punctures"])), ("trials with damage", lambda s: str(s["damage"]))]
     lines = ["# Comparison: autonomous, robot-assisted and free-hand", "",
              "Campaigns: " + ", ".join(f"`{f}` ({m})" for f, (m, *_) in zip(folders, runs)), "",
              "| figure | " + " | ".join(m for m, *_ in runs) + " | paper |", "|" + " --- |" * (len(runs) + 2)]
-    paper = {"|Dz| after puncture, um": "autonomous mean 11, assisted mean 20"}
+    paper = {"Z overshoot after puncture (abs Dz), um": "autonomous mean 11, assisted mean 20"}
     for label, f in rows:
         lines.append(f"| {label} | " + " | ".join(f(s) for _, s, _, _ in runs) + f" | {paper.get(label, '')} |")
     lines += [""] + [f"![{c}](figures/{n})\n\n{c}\n" for n, c in made]
