@@ -61,7 +61,45 @@ class Snapshot:
     error: str | None = None
 
 
-class Controller:
+class SnapshotThread:
+    """A thread that publishes immutable :class:`Snapshot` objects to the console's readers
+    (the live :class:`Controller` and the replay of a recording)."""
+
+    JOIN_S = 5.0
+
+    def _init_thread(self, name: str, first: Snapshot) -> None:
+        self._stop = threading.Event()
+        self._cond = threading.Condition()
+        self._snapshot = first
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+
+    def _run(self) -> None:
+        raise NotImplementedError
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=self.JOIN_S)
+
+    def snapshot(self) -> Snapshot:
+        return self._snapshot
+
+    def wait_snapshot(self, after_seq: int, timeout: float) -> Snapshot:
+        """The first snapshot newer than ``after_seq`` (or the current one after ``timeout``)."""
+        with self._cond:
+            self._cond.wait_for(lambda: self._snapshot.seq > after_seq or self._stop.is_set(), timeout)
+            return self._snapshot
+
+    def _set_snapshot(self, snap: Snapshot) -> None:
+        with self._cond:
+            self._snapshot = snap
+            self._cond.notify_all()
+
+
+class Controller(SnapshotThread):
     """The simulated bench and the procedure loop in one thread, driven by the wall clock."""
 
     def __init__(self, scenario: Scenario, detectors: Callable = real_detectors, params: ProcedureParams | None = None):
@@ -70,8 +108,6 @@ class Controller:
         self.loop = ProcedureLoop(self.world.robot, self.world.camera, tip, contact, puncture, params,
                                   kin=self.world.kin)
         self._calls: deque[tuple[Callable, Future]] = deque()
-        self._stop = threading.Event()
-        self._cond = threading.Condition()
         self._trail: deque = deque(maxlen=TRAIL_LEN)
         self._rtf_hist: deque = deque()
         self._rcm_max: float | None = None
@@ -82,28 +118,13 @@ class Controller:
         self.gamma = getattr(contact, "gamma", self.loop.params.gamma)  # the NCC card's threshold, if it has one
         self.min_tip_confidence = self.loop.params.min_tip_confidence
         self._seq = 0
-        self._snapshot = self._make_snapshot(None)
-        self._thread = threading.Thread(target=self._run, name="rvc-controller", daemon=True)
+        self._init_thread("rvc-controller", self._make_snapshot(None))
 
     # ----------------------------------------------------------- thread API
-    def start(self) -> None:
-        self._thread.start()
-
     def close(self) -> None:
         """Stop the robot and the thread."""
         self.loop.estop()
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=5.0)
-
-    def snapshot(self) -> Snapshot:
-        return self._snapshot
-
-    def wait_snapshot(self, after_seq: int, timeout: float) -> Snapshot:
-        """The first snapshot newer than ``after_seq`` (or the current one after ``timeout``)."""
-        with self._cond:
-            self._cond.wait_for(lambda: self._snapshot.seq > after_seq or self._stop.is_set(), timeout)
-            return self._snapshot
+        super().close()
 
     def call(self, fn: Callable[[ProcedureLoop], object]):
         """Run ``fn(loop)`` in the controller thread between ticks; its result or its exception."""
@@ -196,10 +217,7 @@ class Controller:
         if record["broyden_updates"] != self._last_updates and self._last_J is not None:
             self._J_change = float(np.linalg.norm(J - self._last_J) / np.linalg.norm(J))
         self._last_J, self._last_updates = J, record["broyden_updates"]
-        snap = self._make_snapshot(record)
-        with self._cond:
-            self._snapshot = snap
-            self._cond.notify_all()
+        self._set_snapshot(self._make_snapshot(record))
 
     def _make_snapshot(self, record: dict | None) -> Snapshot:
         w, lp, st = self.world, self.loop, self.loop.state

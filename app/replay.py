@@ -12,14 +12,13 @@ refused with a message, and nothing moves.
 from __future__ import annotations
 
 import json
-import threading
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from app.controller import PROCEDURE, Snapshot
+from app.controller import PROCEDURE, Snapshot, SnapshotThread
 from rvc.config import Scenario
 from rvc.procedure.navigation import Phase, ProcedureParams, rcm_from_tip
 from rvc.sim.world import SimWorld
@@ -56,7 +55,7 @@ def load_recording(path: Path) -> tuple[dict, dict]:
     return rec, trial
 
 
-class ReplayController:
+class ReplayController(SnapshotThread):
     """Plays a recording as the console's snapshots (same reader API as the live controller)."""
 
     def __init__(self, scenario: Scenario, recording: Path):
@@ -67,8 +66,6 @@ class ReplayController:
         self.frames = self._read_video(Path(recording).with_suffix(".mp4"))
         self.min_tip_confidence = ProcedureParams().min_tip_confidence
         self.gamma = ProcedureParams().gamma
-        self._cond = threading.Condition()
-        self._stop = threading.Event()
         self._seq = 0
         self._rcm = self._rcm_point()
         active = [r["phase"] in PROCEDURE_NAMES for r in self.rows]
@@ -79,8 +76,7 @@ class ReplayController:
         self._events = [(r["t"], r["event"], r["message"]) for r in self.rows if r.get("event")]
         self._events_until = np.cumsum([bool(r.get("event")) for r in self.rows])
         self._started = next((r["t"] for r in self.rows if r.get("event") == "start"), None)
-        self._snapshot = self._make(0)
-        self._thread = threading.Thread(target=self._run, name="rvc-replay", daemon=True)
+        self._init_thread("rvc-replay", self._make(0))
 
     @staticmethod
     def _read_video(path: Path) -> list[np.ndarray]:
@@ -120,32 +116,12 @@ class ReplayController:
             truth_phase=self.truth[i]["phase"] if i < len(self.truth) else "",
             events=tuple(self._events[: self._events_until[i]]))
 
-    # ---------------------------------------------------- controller reader API
-    def start(self) -> None:
-        self._thread.start()
-
-    def close(self) -> None:
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=2.0)
-
-    def snapshot(self) -> Snapshot:
-        return self._snapshot
-
-    def wait_snapshot(self, after_seq: int, timeout: float) -> Snapshot:
-        with self._cond:
-            self._cond.wait_for(lambda: self._snapshot.seq > after_seq or self._stop.is_set(), timeout)
-            return self._snapshot
-
     def _run(self) -> None:
         while not self._stop.is_set():
             for i in range(len(self.rows)):
                 if self._stop.is_set():
                     return
-                snap = self._make(i)
-                with self._cond:
-                    self._snapshot = snap
-                    self._cond.notify_all()
+                self._set_snapshot(self._make(i))
                 time.sleep(FRAME_S)
             self._stop.wait(PAUSE_S)
 

@@ -58,11 +58,11 @@ class UnexplainedTipMotion:
         p = np.asarray(tip_xyz, float)
         self._frames.append((np.array([tip.u, tip.v]), p.copy(), float(progress_m)))
         frames = list(self._frames)
-        older = [i for i in range(len(frames) - self.k) if frames[i][2] <= progress_m - self.window_m]
-        if not older or older[-1] + 1 < self.k:
+        last = next((i for i in range(len(frames) - self.k - 1, -1, -1)  # newest frame a window back (progress grows)
+                     if frames[i][2] <= progress_m - self.window_m), None)
+        if last is None or last + 1 < self.k:
             return MotionReading(None, False)
-        ref = frames[older[-1] + 1 - self.k: older[-1] + 1]
-        now = frames[-self.k:]
+        ref, now = frames[last + 1 - self.k: last + 1], frames[-self.k:]
         px_ref, px_now = np.median([f[0] for f in ref], axis=0), np.median([f[0] for f in now], axis=0)
         xy_ref, xy_now = np.median([f[1][:2] for f in ref], axis=0), np.median([f[1][:2] for f in now], axis=0)
         rest = px_now - px_ref - np.asarray(J, float) @ (xy_now - xy_ref)  # both medians over the same frames

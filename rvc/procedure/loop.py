@@ -233,7 +233,6 @@ class ProcedureLoop:
             t=frame.t, tip_xyz=pose_frame.translation.copy(), tip_axis=pose_frame.rotation[:, 2].copy(), tip=tip,
             contact=bool(self._ncc is not None and self._ncc.contact),
             slide_contact=bool(self._slide is not None and self._slide.fired),
-
             puncture=bool(self._puncture is not None and self._puncture.punctured),
             motion_done=self._motion_done(js.q), request=request, goal_shift_px=self._goal_shift)
         self.state, cmd = nav.step(self.state, obs, p)
