@@ -39,6 +39,7 @@ Everything is deterministic in (eye, seed, scene, camera).
 from __future__ import annotations
 
 from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import lru_cache
 
@@ -68,6 +69,7 @@ ATLAS_GAP = 4  # empty rows between band grids stacked in one image (more than t
 N_GLINTS = 5
 GAIN_CODE = 160.0  # the illumination gain travels as uint8 gain * GAIN_CODE (0.6 % steps, up to 1.59)
 NOISE_PAD = 1024  # the noise bank has this many rows more than a frame; each frame takes a seeded band
+CODEC_SEAM = 240  # the frame is coded as two halves in parallel, split on this row (a multiple of 16)
 
 
 # ============================================================== camera model
@@ -192,6 +194,12 @@ def _blur(img: np.ndarray, sigma: float) -> np.ndarray:
     small = cv2.resize(img, (max(1, w // f), max(1, h // f)), interpolation=cv2.INTER_AREA)
     small = cv2.GaussianBlur(small, (0, 0), np.sqrt(max(sigma**2 / f**2 - 0.25, 0.25)), borderType=cv2.BORDER_REFLECT)
     return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+@lru_cache(maxsize=1)
+def _codec_pool() -> ThreadPoolExecutor:
+    """One worker thread for the second half of the sensor-and-codec step."""
+    return ThreadPoolExecutor(1, thread_name_prefix="rvc-codec")
 
 
 @lru_cache(maxsize=4)
@@ -678,9 +686,26 @@ class MicroscopeRenderer:
             self._draw_pop_flash(frame, gain, scene, cam, off)
         frame_key = int(round(scene.t * 1e6)) & 0xFFFFFFFF  # the noise is seeded per frame time
         oy = int(np.random.default_rng([self.seed, 0x5E45, frame_key]).integers(0, NOISE_PAD))
-        img = cv2.add(frame, self._noise[oy:oy + HEIGHT], dtype=cv2.CV_8U)  # sensor noise, 8 bits
-        _, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(self.cfg.jpeg_quality)])
-        return cv2.imdecode(buf, cv2.IMREAD_COLOR_RGB)
+        return self._sensor_and_codec(frame, oy)
+
+    def _sensor_and_codec(self, frame: np.ndarray, oy: int) -> np.ndarray:
+        """Sensor noise (8 bits) and the JPEG round trip of the video link, RGB out.
+
+        The top and bottom halves go through it in parallel (OpenCV releases the GIL).  They
+        split on a 16-row MCU boundary, so every 8 x 8 block is coded as in one whole-frame
+        pass; only the decoder's chroma upsampling on the two seam rows sees its own edge
+        instead of the neighbouring block row."""
+        quality = [cv2.IMWRITE_JPEG_QUALITY, int(self.cfg.jpeg_quality)]
+        out = np.empty((HEIGHT, WIDTH, 3), np.uint8)
+
+        def code(r0, r1):
+            img = cv2.add(frame[r0:r1], self._noise[oy + r0:oy + r1], dtype=cv2.CV_8U)
+            out[r0:r1] = cv2.imdecode(cv2.imencode(".jpg", img, quality)[1], cv2.IMREAD_COLOR_RGB)
+
+        top = _codec_pool().submit(code, 0, CODEC_SEAM)
+        code(CODEC_SEAM, HEIGHT)
+        top.result()
+        return out
 
     # ---------------------------------------------------------- illumination
     def light_center(self, t: float, cam: CameraState) -> np.ndarray:
