@@ -62,3 +62,30 @@ def test_a_failing_detector_ends_in_a_safe_explained_stop():
         loop.run(world.step, world.clock.now, lambda lp: False, 1.0)
     assert loop.state.phase.value == "aborted" and "weights gave NaN" in loop.state.message
     assert loop.plan is None and not np.any(world.robot.last_sent)
+
+
+def test_mpc_replans_keep_a_slow_insertion_at_its_planned_speed():
+    # regression: re-plans that started from the commanded twist fed the tracker's look-ahead back into the
+    # plan, and a 6 s insertion at 0.025 mm/s sped up until it ran away by millimetres at the speed limit
+    from rvc.procedure.loop import ProcedureLoop
+    from rvc.sim.world import SimWorld
+
+    world = SimWorld(load_scenario())
+    loop = ProcedureLoop(world.robot, world.camera, *oracle_detectors(world), kin=world.kin)
+    loop.set_rcm()
+    pose = world.kin.tip_pose(world.robot.q_true)
+    start, goal = pose.translation.copy(), pose.translation + 150e-6 * pose.rotation[:, 2]
+    loop._plan_to(goal, 6.0, world.clock.now())
+    path = [start]
+    for _ in range(7 * 30):  # 7 s of 30 Hz re-plans, 250 Hz control
+        for _ in range(8):
+            loop.control_tick()
+            world.step(1 / 240)
+        loop._plan_to(None, 0.0, world.clock.now())
+        path.append(world.kin.tip_pose(world.robot.q_true).translation.copy())
+    path = np.array(path)
+    speed = np.linalg.norm(np.diff(path, axis=0), axis=1) * 30
+    assert speed.max() < 2.5 * 0.025e-3  # a smooth 6 s profile peaks at ~1.9x its mean
+    assert np.linalg.norm(path[-1] - goal) < 5e-6
+    off_line = np.linalg.norm(np.cross(path - start, goal - start), axis=1) / np.linalg.norm(goal - start)
+    assert off_line.max() < 10e-6

@@ -128,6 +128,10 @@ class Trajectory:
     def duration_s(self) -> float:
         return float(self.t[-1])
 
+    def twist_at(self, t: float) -> np.ndarray:
+        """The planned body twist (6,) ``t`` s after the start (held past either end)."""
+        return np.array([np.interp(t, self.t, self.V[:, i]) for i in range(6)])
+
     def rcm_errors_m(self) -> np.ndarray:
         """Sclera residual (m) at every state."""
         d = self.p_rcm - self.p

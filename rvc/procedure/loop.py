@@ -180,11 +180,15 @@ class ProcedureLoop:
         toward the current plan's goal over its remaining time (MPC)."""
         js = self._history[-1]
         pose = self.kin.tip_pose(js.q)
-        V0 = self.kin.body_jacobian(js.q) @ self._qd_sent
         t0 = time.perf_counter()
         if waypoint is None:
-            plan = self.optimizer.replan(pose.translation, pose.rotation, V0, elapsed_s=t_now - self.plan_started)
+            # from the measured pose with the twist the plan scheduled for now: starting from the commanded
+            # twist fed the tracker's look-ahead back into every re-plan, and a slow move (the insertion)
+            # sped up until it ran away at the tip-speed limit
+            elapsed = t_now - self.plan_started
+            plan = self.optimizer.replan(pose.translation, pose.rotation, self.plan.twist_at(elapsed), elapsed_s=elapsed)
         else:
+            V0 = self.kin.body_jacobian(js.q) @ self._qd_sent
             R_goal = rcm_goal_rotation(self.kin, js.q, waypoint, self.state.rcm_m)
             plan = self.optimizer.solve(pose.translation, pose.rotation, V0, waypoint, R_goal, self.state.rcm_m,
                                         max(duration_s, MIN_MOVE_S))
