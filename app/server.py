@@ -256,6 +256,7 @@ class Console:
                 "reset": gui.add_button("Reset", hint="clear an abort or an E-stop"),
             }
         readout = gui.add_html("")
+        gui.add_html(ESTOP_KEY_HTML)
         with gui.add_folder("Plots"):
             plots = {key: self._add_plot(gui, key) for key in PLOTS}
         with gui.add_folder("View", expand_by_default=False):
@@ -473,6 +474,19 @@ class Console:
 
 PLOTS = {"pixel_error": ("pixel error (px)", "#4cc9f0"), "ncc_drop": ("NCC drop", "#ffd166"),
          "puncture_probability": ("puncture probability", "#ef476f"), "rcm_error_um": ("RCM error (um)", "#06d6a0")}
+# The keyboard E-stop (issue 7): viser has no key events, but its HTML element runs an image's
+# error handler, which binds Escape (anywhere) and Space (outside text fields) to a click on this
+# browser's own E-STOP button, so the key takes the button's path to the robot.  Static text: nothing
+# from any browser is put into it.
+ESTOP_KEY_HTML = (
+    '<small>E-STOP: Esc or Space</small><img src="data:," alt="" style="display:none" onerror="'
+    "if(!window.rvcEstopKey){window.rvcEstopKey=1;document.addEventListener('keydown',function(e){"
+    "var t=e.target&&e.target.tagName;"
+    "if(e.key==='Escape'||(e.key===' '&&t!=='INPUT'&&t!=='TEXTAREA')){"
+    "var b=Array.from(document.querySelectorAll('button')).find(function(x){return x.textContent.trim()==='E-STOP';});"
+    "if(b){e.preventDefault();b.click();}}},true);}"
+    '">'
+)
 NOTIFY = {"contact": ("Contact", "blue"), "puncture": ("Puncture", "violet"), "hold": ("Hold", "green"),
           "aborted": ("Aborted", "red"), "estop": ("E-STOP", "red"), "retracted": ("Retracted", "gray")}
 

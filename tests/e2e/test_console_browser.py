@@ -262,3 +262,25 @@ def test_estop_in_the_browser_zeroes_the_command_at_once(console, browser):
     (SHOTS / "estop_latency.json").write_text(json.dumps({"click_to_zero_command_ms": latency_ms}))
     print(f"\nE-stop: browser click to zero commanded velocity {latency_ms:.0f} ms")
     assert latency_ms < 2000
+
+
+def test_escape_and_space_are_keyboard_estops(console, browser):
+    """Issue 7: Escape and Space (outside text fields) take the E-STOP button's path to the robot."""
+    from rvc.procedure.navigation import Phase
+
+    ctrl = console.controller
+    robot = ctrl.world.robot
+    page, client = _open(browser, console)
+    hint = page.get_by_text("E-STOP: Esc or Space")
+    _wait(page, hint.is_visible, 10, "the keyboard E-stop hint")
+    for key in ("Escape", "Space"):
+        _click_pixel(page, client, _goal(console))
+        _wait(page, lambda: ctrl.snapshot().goal_px is not None, 10, "the goal")
+        _start(page, ctrl)
+        _wait_state(ctrl, lambda s: s.phase is Phase.ALIGN and np.any(robot.last_sent), 60)
+        page.evaluate("() => document.activeElement && document.activeElement.blur()")  # no text field focused
+        page.keyboard.press(key)
+        s = _wait_state(ctrl, lambda s: s.phase is Phase.ESTOPPED, 30)
+        assert s.message == "E-stop" and not np.any(robot.last_sent), key
+        page.get_by_role("button", name="Reset").click()
+        _wait_state(ctrl, lambda s: s.phase is Phase.IDLE, 30)
