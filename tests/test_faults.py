@@ -2,6 +2,7 @@
 safe, explained stop that names it, with no unsafe event (simulator ORACLE detectors, tests only:
 this checks the safety layer, not the networks)."""
 
+import numpy as np
 import pytest
 
 from rvc.config import FAULT_KINDS, load_scenario
@@ -43,3 +44,13 @@ def test_a_bumped_microscope_is_ridden_through_by_goal_re_registration():
     assert r["xy_error_um"] < 30.0 and r["unsafe"] == []
     s = summarize_faults([r])
     assert s["completed_despite_fault"] == 1 and s["unsafe_total"] == 0
+
+
+def test_an_eye_without_a_usable_vein_is_replaced_by_a_spare_not_fatal():
+    # eye seed 103 shows no vein running along the needle: the fault campaign once stopped there
+    from rvc.sim.world import SimWorld
+    from rvc.trials.campaign import eye_world, simulated_click
+
+    with pytest.raises(RuntimeError, match="no vein in view"):
+        simulated_click(SimWorld(load_scenario().with_seed(103)), np.random.default_rng(0))
+    assert eye_world(load_scenario().with_seed(103), 0).scenario.seed == 1103

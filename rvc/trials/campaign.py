@@ -238,7 +238,7 @@ def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int,
     return result
 
 
-def _eye_world(scenario: Scenario, eye: int) -> SimWorld:
+def eye_world(scenario: Scenario, eye: int) -> SimWorld:
     """Eye number ``eye``; one with no vein in view running along the needle is replaced by a spare
     (seed + 1000 k), as a lab would take another eye."""
     for spare in range(SPARE_EYES + 1):
@@ -257,7 +257,7 @@ def run_eye(scenario: Scenario, eye: int, per_eye: int, mpc_from: int, detectors
     """``per_eye`` trials back to back on eye number ``eye``; trials ``>= mpc_from`` (campaign-wide index) use MPC.
     ``mode`` ``assisted`` or ``freehand``: the modelled surgeon performs them (:mod:`rvc.trials.operators`).
     ``video_dir``: each autonomous trial's video goes to ``trial_NN.mp4`` there."""
-    world = _eye_world(scenario, eye)
+    world = eye_world(scenario, eye)
     if mode != "autonomous":
         return _run_operator_eye(world, scenario, eye, per_eye, mode, progress)
     base = params or ProcedureParams()

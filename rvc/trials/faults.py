@@ -26,8 +26,7 @@ from rvc.config import Scenario
 from rvc.procedure.loop import ProcedureLoop
 from rvc.procedure.navigation import ProcedureParams
 from rvc.procedure.safety import SafetyLimits
-from rvc.sim.world import SimWorld
-from rvc.trials.campaign import operator_preposition, real_detectors, run_trial, simulated_click
+from rvc.trials.campaign import eye_world, operator_preposition, real_detectors, run_trial, simulated_click
 
 OPERATOR_ESTOP = "operator_estop"  # not a world fault: the operator presses E-stop
 # kind: (duration s (0: for the rest of the run), kind-specific value, words of the stop message that
@@ -58,7 +57,9 @@ def run_fault(scenario: Scenario, kind: str, phase: str, seed: int, detectors: C
         raise ValueError(f"unknown fault kind {kind!r}; expected one of {', '.join(FAULTS)}")
     if phase not in PHASES:
         raise ValueError(f"unknown phase {phase!r}; expected one of {', '.join(PHASES)}")
-    world = SimWorld(dataclasses.replace(scenario.with_seed(seed), faults=()))  # only the injected fault
+    # only the injected fault; an eye with no vein in view along the needle is replaced by a spare
+    world = eye_world(dataclasses.replace(scenario.with_seed(seed), faults=()), 0)
+    seed = world.scenario.seed
     tip, contact, puncture = detectors(world)
     limits = SafetyLimits()
     loop = ProcedureLoop(world.robot, world.camera, tip, contact, puncture, params or ProcedureParams(), kin=world.kin,
