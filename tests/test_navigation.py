@@ -135,6 +135,17 @@ def test_alignment_that_never_converges_aborts():
     assert s.phase is Phase.ABORTED and "could not align" in s.message and c.motion == "stop"
 
 
+def test_realignment_during_lowering_that_never_converges_aborts():
+    s, _ = lowering()
+    s, _ = run(s, [obs(0.8 + 0.1 * k, px=(323.0, 240.0), xyz=(0, 0, 0.96e-3)) for k in range(3)])
+    assert s.phase is Phase.ALIGN and s.event == "drift"
+    drift_t = s.phase_t
+    s, c = nav.step(s, obs(drift_t + P.realign_limit_s - 0.1, px=(323.0, 240.0), motion_done=False), P)
+    assert s.phase is Phase.ALIGN
+    s, c = nav.step(s, obs(drift_t + P.realign_limit_s + 0.1, px=(323.0, 240.0), motion_done=False), P)
+    assert s.phase is Phase.ABORTED and "could not re-align" in s.message and c.motion == "stop"
+
+
 def test_lowering_cap_aborts():
     s, _ = lowering()
     s, c = nav.step(s, obs(0.5, xyz=(0, 0, 1e-3 - P.max_lowering_m - 1e-5), motion_done=False), P)

@@ -69,6 +69,10 @@ class ProcedureParams:
     tip_lost_s: float = 0.5  # tip unseen this long while servoing -> abort
     time_limit_s: float = 180.0
     align_limit_s: float = 60.0  # the first alignment has not converged within this -> abort
+    # a re-alignment during the lowering has not converged within this -> abort: in the session-4 and -5
+    # campaigns re-alignments took 1.5 s (median), 6.6 s (p90); the longer ones servoed XY with the tip held
+    # by tissue and ended in artery cuts, double punctures and 150 s timeouts
+    realign_limit_s: float = 15.0
     retract_m: float = 0.5e-3
     rcm_distance_m: float = 0.02  # virtual RCM this far up the tool axis (paper's experiments)
 
@@ -247,6 +251,9 @@ def _align(state: NavState, obs: Observation, params: ProcedureParams):
         return _enter(state, Phase.CONTACT, obs.t, "contact", contact_xyz=obs.tip_xyz.copy(), waypoint=None), Command("stop")
     if not state.contact_armed and obs.t - state.started_t > params.align_limit_s:
         return abort(state, obs.t, f"could not align the tip with the goal within {params.align_limit_s:.0f} s")
+    if state.contact_armed and obs.t - state.phase_t > params.realign_limit_s:
+        return abort(state, obs.t, f"could not re-align within {params.realign_limit_s:.0f} s while lowering "
+                                   "(the tip may be held by tissue)")
     px, stop = _servoing_tip(state, obs, params)
     if stop:
         return stop
