@@ -135,20 +135,6 @@ def test_alignment_that_never_converges_aborts():
     assert s.phase is Phase.ABORTED and "could not align" in s.message and c.motion == "stop"
 
 
-def test_a_realignment_the_tip_does_not_follow_is_a_contact():
-    s, _ = lowering()
-    s, _ = run(s, [obs(0.8 + 0.1 * k, px=(330.0, 240.0), xyz=(0, 0, 0.96e-3)) for k in range(3)])
-    assert s.phase is Phase.ALIGN and s.event == "drift"
-    J = nav.usable_jacobian(s.servo, P.servo)
-    travel = -np.linalg.solve(J, [10.0, 0.0])  # the move that should bring the tip 10 px back to the goal
-    moved = (travel[0], travel[1], 0.96e-3)
-    follows = tuple(np.array([330.0, 240.0]) + J @ travel * 0.8)
-    s2, _ = run(s, [obs(1.2 + 0.1 * k, px=follows, xyz=moved) for k in range(3)])
-    assert s2.phase is Phase.ALIGN  # it followed: still re-aligning
-    s3, cmds = run(s, [obs(1.2 + 0.1 * k, px=(329.0, 240.0), xyz=moved) for k in range(3)])  # it barely moved
-    assert s3.phase is Phase.CONTACT and s3.message == "contact (tip held)" and cmds[-1].motion == "stop"
-
-
 def test_realignment_during_lowering_that_never_converges_aborts():
     s, _ = lowering()
     s, _ = run(s, [obs(0.8 + 0.1 * k, px=(323.0, 240.0), xyz=(0, 0, 0.96e-3)) for k in range(3)])
@@ -170,21 +156,10 @@ def test_tip_lost_holds_then_aborts():
     s = started()
     s, c = nav.step(s, obs(0.1, px=None), P)
     assert s.phase is Phase.ALIGN and c.motion == "stop"
-    s, c = nav.step(s, obs(0.2, px=(360.0, 240.0), conf=0.01), P)  # doubtful, and not where the kinematics put it
-    assert s.phase is Phase.ALIGN and c.motion == "stop" and s.message == "tip not seen: holding"
+    s, c = nav.step(s, obs(0.2, conf=0.01), P)  # low confidence counts as unseen
+    assert s.phase is Phase.ALIGN and c.motion == "stop"
     s, c = nav.step(s, obs(0.7, px=None), P)
     assert s.phase is Phase.ABORTED and "tip lost" in s.message
-
-
-def test_a_doubtful_tip_counts_where_the_encoders_and_the_jacobian_put_it():
-    s = started(goal=(330.0, 240.0))  # the start frame saw the tip at (320, 240), confidently, at x = 0
-    J = nav.usable_jacobian(s.servo, P.servo)
-    moved = np.array([20e-6, 0.0, 1e-3])  # the robot went 20 um along X since
-    there = np.array([320.0, 240.0]) + J @ moved[:2]
-    s, c = nav.step(s, obs(0.3, px=tuple(there + 1.5), conf=0.02, xyz=tuple(moved)), P)
-    assert s.phase is Phase.ALIGN and s.message != "tip not seen: holding" and s.tip_seen_t == 0.3
-    s, c = nav.step(s, obs(0.4, px=tuple(there + 6.0), conf=0.02, xyz=tuple(moved)), P)
-    assert s.message == "tip not seen: holding" and c.motion == "stop"
 
 
 def test_stop_estop_reset_and_time_limit():

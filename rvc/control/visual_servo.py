@@ -85,14 +85,9 @@ def restart_reference(est: BroydenJacobian) -> BroydenJacobian:
     return BroydenJacobian(est.J, est.last_good, None, None, est.updates)
 
 
-def usable_jacobian(est: BroydenJacobian, params: ServoParams) -> np.ndarray:
-    """``J``, or its last well-conditioned value when it has become near-singular."""
-    return est.J if np.linalg.cond(est.J) <= params.max_condition else est.last_good
-
-
 def servo_step(est: BroydenJacobian, goal_px, tip_px, params: ServoParams, max_step_m: float) -> np.ndarray:
     """``dp = J^-1 (i_goal - i_tt)`` in robot XY (m), no longer than ``max_step_m``."""
-    J = usable_jacobian(est, params)
+    J = est.J if np.linalg.cond(est.J) <= params.max_condition else est.last_good
     err = np.asarray(goal_px, dtype=float) - np.asarray(tip_px, dtype=float)
     dp = np.linalg.solve(J, err)
     n = float(np.linalg.norm(dp))

@@ -18,8 +18,7 @@ from enum import Enum
 
 import numpy as np
 
-from rvc.control.visual_servo import (BroydenJacobian, ServoParams, observe, restart_reference, servo_step,
-                                      usable_jacobian)
+from rvc.control.visual_servo import BroydenJacobian, ServoParams, observe, restart_reference, servo_step
 from rvc.types import TipEstimate
 
 
@@ -66,10 +65,6 @@ class ProcedureParams:
     # site that never aligned, but at 0.3 most trials that reached the hold at 0.1 stopped on a lost tip; the
     # alignment judges a median of frames, robust to the outliers 0.1 lets through, and gives up after 60 s
     min_tip_confidence: float = 0.1
-    # ... and a less confident estimate still counts within this of where the encoders and the image Jacobian put
-    # the tip (session 5 campaign: near the goal on a vein the network's estimate stayed 2-4 px from the truth
-    # while its confidence fell to 0.01-0.1, and three trials stopped on a "lost" tip)
-    tip_consistency_px: float = 4.0
     broyden_min_confidence: float = 0.5  # Broyden updates only from estimates at least this confident
     tip_lost_s: float = 0.5  # tip unseen this long while servoing -> abort
     time_limit_s: float = 180.0
@@ -78,8 +73,6 @@ class ProcedureParams:
     # campaigns re-alignments took 1.5 s (median), 6.6 s (p90); the longer ones servoed XY with the tip held
     # by tissue and ended in artery cuts, double punctures and 150 s timeouts
     realign_limit_s: float = 15.0
-    # third contact cue: a re-alignment moved the robot this far in XY and the tip followed by less than half
-    held_travel_m: float = 50e-6
     retract_m: float = 0.5e-3
     rcm_distance_m: float = 0.02  # virtual RCM this far up the tool axis (paper's experiments)
 
@@ -139,8 +132,6 @@ class NavState:
     lower_start_z: float | None = None
     contact_xyz: np.ndarray | None = None
     tip_seen_t: float | None = None
-    tip_ref: tuple[np.ndarray, np.ndarray] | None = None  # last confident tip pixel and the encoder tip then
-    realign_ref: tuple[np.ndarray, np.ndarray] | None = None  # tip pixel and encoder tip when the drift was seen
     contact_armed: bool = False
     message: str = ""
     event: str | None = None  # what happened on the last step, for logs and notifications
@@ -190,6 +181,12 @@ def current_goal(state: NavState, obs: Observation) -> np.ndarray:
     return np.asarray(state.goal_px, float) + np.asarray(obs.goal_shift_px, float)
 
 
+def _tip_px(obs: Observation, params: ProcedureParams) -> np.ndarray | None:
+    if obs.tip is None or obs.tip.confidence < params.min_tip_confidence:
+        return None
+    return np.array([obs.tip.u, obs.tip.v])
+
+
 def _move(state: NavState, waypoint: np.ndarray, speed: float, **flags) -> tuple[NavState, Command]:
     return dataclasses.replace(state, waypoint=waypoint, recent_px=()), Command("move", waypoint, speed, **flags)
 
@@ -213,7 +210,7 @@ def step(state: NavState, obs: Observation, params: ProcedureParams) -> tuple[Na
         if state.phase is not Phase.READY:
             why = "a procedure is already running" if state.phase in ACTIVE else "set the goal and the RCM point first"
             return dataclasses.replace(state, message=f"start refused: {why}"), Command()
-        state = _enter(state, Phase.ALIGN, obs.t, "start", started_t=obs.t, tip_seen_t=obs.t, tip_ref=None, message="",
+        state = _enter(state, Phase.ALIGN, obs.t, "start", started_t=obs.t, tip_seen_t=obs.t, message="",
                        servo=restart_reference(state.servo), recent_px=(), contact_armed=False)
     if req == "retract":
         if state.phase not in (Phase.HOLD, Phase.ABORTED):
@@ -229,23 +226,13 @@ def step(state: NavState, obs: Observation, params: ProcedureParams) -> tuple[Na
 
 
 def _servoing_tip(state: NavState, obs: Observation, params: ProcedureParams):
-    """The tip pixel for servoing and the state that remembers it, or an abort/stop when it is lost.
-
-    A confident estimate is taken; a doubtful one only within ``tip_consistency_px`` of the last
-    confident one moved by the image Jacobian times the robot's XY travel since (the encoders)."""
-    tip = obs.tip
-    if tip is not None:
-        px = np.array([tip.u, tip.v])
-        if tip.confidence >= params.min_tip_confidence:
-            return px, dataclasses.replace(state, tip_ref=(px, np.array(obs.tip_xyz, float))), None
-        if state.tip_ref is not None:
-            ref_px, ref_xyz = state.tip_ref
-            predicted = ref_px + usable_jacobian(state.servo, params.servo) @ (obs.tip_xyz - ref_xyz)[:2]
-            if np.linalg.norm(px - predicted) <= params.tip_consistency_px:
-                return px, state, None
-    if obs.t - (state.tip_seen_t if state.tip_seen_t is not None else obs.t) > params.tip_lost_s:
-        return None, state, abort(state, obs.t, f"needle tip lost for more than {params.tip_lost_s:.1f} s")
-    return None, state, (dataclasses.replace(state, message="tip not seen: holding"), Command("stop"))
+    """The tip pixel for servoing, or an abort/stop when it is lost."""
+    px = _tip_px(obs, params)
+    if px is None:
+        if obs.t - (state.tip_seen_t if state.tip_seen_t is not None else obs.t) > params.tip_lost_s:
+            return None, abort(state, obs.t, f"needle tip lost for more than {params.tip_lost_s:.1f} s")
+        return None, (dataclasses.replace(state, message="tip not seen: holding"), Command("stop"))
+    return px, None
 
 
 def _settled_px(state: NavState, obs: Observation, px: np.ndarray, params: ProcedureParams):
@@ -267,7 +254,7 @@ def _align(state: NavState, obs: Observation, params: ProcedureParams):
     if state.contact_armed and obs.t - state.phase_t > params.realign_limit_s:
         return abort(state, obs.t, f"could not re-align within {params.realign_limit_s:.0f} s while lowering "
                                    "(the tip may be held by tissue)")
-    px, state, stop = _servoing_tip(state, obs, params)
+    px, stop = _servoing_tip(state, obs, params)
     if stop:
         return stop
     servo = state.servo
@@ -280,9 +267,6 @@ def _align(state: NavState, obs: Observation, params: ProcedureParams):
     state, median = _settled_px(state, obs, px, params)
     if median is None:
         return state, Command()
-    if state.contact_armed and _tip_held(state, obs, median, params):
-        return _enter(state, Phase.CONTACT, obs.t, "contact", contact_xyz=obs.tip_xyz.copy(), waypoint=None,
-                      message="contact (tip held)"), Command("stop")
     if np.linalg.norm(goal - median) <= params.alpha_px:
         start_contact = not state.contact_armed
         z0 = state.lower_start_z if state.lower_start_z is not None else float(obs.tip_xyz[2])
@@ -291,19 +275,6 @@ def _align(state: NavState, obs: Observation, params: ProcedureParams):
         return _move(state, obs.tip_xyz - np.array([0, 0, params.eta_m]), params.lower_speed_m_s,
                      start_contact=start_contact)
     return _servo_move(state, obs, median, params)
-
-
-def _tip_held(state: NavState, obs: Observation, median_px: np.ndarray, params: ProcedureParams) -> bool:
-    """A re-alignment moved the robot ``held_travel_m`` or more in XY, but the tip (median of the
-    frames at rest) followed by less than half of what the image Jacobian predicts: tissue holds it."""
-    if state.realign_ref is None:
-        return False
-    ref_px, ref_xyz = state.realign_ref
-    travel = (obs.tip_xyz - ref_xyz)[:2]
-    if np.linalg.norm(travel) < params.held_travel_m:
-        return False
-    predicted = usable_jacobian(state.servo, params.servo) @ travel
-    return float((median_px - ref_px) @ predicted) < 0.5 * float(predicted @ predicted)
 
 
 def _servo_move(state: NavState, obs: Observation, tip_px: np.ndarray, params: ProcedureParams):
@@ -326,7 +297,7 @@ def _lower(state: NavState, obs: Observation, params: ProcedureParams):
                       message=f"contact ({why})"), Command("stop")
     if state.lower_start_z - obs.tip_xyz[2] > params.max_lowering_m:
         return abort(state, obs.t, f"no contact within {params.max_lowering_m * 1e3:.1f} mm of lowering")
-    px, state, stop = _servoing_tip(state, obs, params)
+    px, stop = _servoing_tip(state, obs, params)
     if stop:
         return stop
     state = dataclasses.replace(state, tip_seen_t=obs.t, message="")
@@ -339,8 +310,7 @@ def _lower(state: NavState, obs: Observation, params: ProcedureParams):
     if median is None:
         return state, Command()
     if np.linalg.norm(current_goal(state, obs) - median) > params.alpha_px:
-        state = _enter(state, Phase.ALIGN, obs.t, "drift", servo=restart_reference(state.servo),
-                       realign_ref=(np.array(median, float), np.array(obs.tip_xyz, float)))
+        state = _enter(state, Phase.ALIGN, obs.t, "drift", servo=restart_reference(state.servo))
         return _servo_move(state, obs, median, params)
     if not params.mpc:
         return _move(state, obs.tip_xyz - np.array([0, 0, params.eta_m]), params.lower_speed_m_s)
