@@ -89,6 +89,10 @@ def test_aligned_lowers_in_eta_steps_and_realigns_on_drift():
     assert cmds[-1].waypoint[0] < 0  # back toward the goal
     s, cmds = run(s, [obs(1.2 + 0.1 * k, xyz=(0, 0, 0.92e-3)) for k in range(3)])
     assert s.phase is Phase.LOWER and s.event == "realigned" and not cmds[-1].start_contact
+    s, _ = run(s, [obs(1.5 + 0.1 * k, px=(323.0, 240.0), xyz=(0, 0, 0.92e-3)) for k in range(3)])
+    assert s.phase is Phase.ALIGN and s.event == "drift"
+    s, c = nav.step(s, obs(1.9, contact=True, motion_done=False), P)  # the NCC fires while re-aligning
+    assert s.phase is Phase.CONTACT and s.message == "contact (NCC drop)" and c.motion == "stop"
 
 
 def test_contact_stops_then_inserts_along_the_needle_axis():

@@ -248,7 +248,8 @@ def _settled_px(state: NavState, obs: Observation, px: np.ndarray, params: Proce
 
 def _align(state: NavState, obs: Observation, params: ProcedureParams):
     if state.contact_armed and obs.contact:  # contact while re-aligning during the lowering
-        return _enter(state, Phase.CONTACT, obs.t, "contact", contact_xyz=obs.tip_xyz.copy(), waypoint=None), Command("stop")
+        return _enter(state, Phase.CONTACT, obs.t, "contact", contact_xyz=obs.tip_xyz.copy(), waypoint=None,
+                      message="contact (NCC drop)"), Command("stop")
     if not state.contact_armed and obs.t - state.started_t > params.align_limit_s:
         return abort(state, obs.t, f"could not align the tip with the goal within {params.align_limit_s:.0f} s")
     if state.contact_armed and obs.t - state.phase_t > params.realign_limit_s:
