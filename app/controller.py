@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import threading
 import time
+from abc import ABC, abstractmethod
 from collections import deque
 from concurrent.futures import Future
 from dataclasses import dataclass, field
@@ -61,7 +62,7 @@ class Snapshot:
     error: str | None = None
 
 
-class SnapshotThread:
+class SnapshotThread(ABC):
     """A thread that publishes immutable :class:`Snapshot` objects to the console's readers
     (the live :class:`Controller` and the replay of a recording)."""
 
@@ -73,8 +74,9 @@ class SnapshotThread:
         self._snapshot = first
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
 
+    @abstractmethod
     def _run(self) -> None:
-        raise NotImplementedError
+        """The thread's body: publish snapshots with :meth:`_set_snapshot` until ``_stop`` is set."""
 
     def start(self) -> None:
         self._thread.start()

@@ -246,10 +246,15 @@ def _settled_px(state: NavState, obs: Observation, px: np.ndarray, params: Proce
     return state, np.median(recent[-params.settle_frames:], axis=0)
 
 
+def _contact_found(state: NavState, obs: Observation, cue: str) -> tuple[NavState, Command]:
+    """Stop where contact was seen, saying which cue saw it."""
+    return _enter(state, Phase.CONTACT, obs.t, "contact", contact_xyz=obs.tip_xyz.copy(), waypoint=None,
+                  message=f"contact ({cue})"), Command("stop")
+
+
 def _align(state: NavState, obs: Observation, params: ProcedureParams):
     if state.contact_armed and obs.contact:  # contact while re-aligning during the lowering
-        return _enter(state, Phase.CONTACT, obs.t, "contact", contact_xyz=obs.tip_xyz.copy(), waypoint=None,
-                      message="contact (NCC drop)"), Command("stop")
+        return _contact_found(state, obs, "NCC drop")
     if not state.contact_armed and obs.t - state.started_t > params.align_limit_s:
         return abort(state, obs.t, f"could not align the tip with the goal within {params.align_limit_s:.0f} s")
     if state.contact_armed and obs.t - state.phase_t > params.realign_limit_s:
@@ -293,9 +298,7 @@ def _lower(state: NavState, obs: Observation, params: ProcedureParams):
     smoothly (the tip barely moves in the image during Z motion).
     """
     if obs.contact or obs.slide_contact:
-        why = "NCC drop" if obs.contact else "tip slide"
-        return _enter(state, Phase.CONTACT, obs.t, "contact", contact_xyz=obs.tip_xyz.copy(), waypoint=None,
-                      message=f"contact ({why})"), Command("stop")
+        return _contact_found(state, obs, "NCC drop" if obs.contact else "tip slide")
     if state.lower_start_z - obs.tip_xyz[2] > params.max_lowering_m:
         return abort(state, obs.t, f"no contact within {params.max_lowering_m * 1e3:.1f} mm of lowering")
     px, stop = _servoing_tip(state, obs, params)
