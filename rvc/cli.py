@@ -126,22 +126,25 @@ def _progress(label: str):
     return show
 
 
-def _tip_set(folder: Path, split: str, n: int) -> Path:
+def _tip_set(folder: Path, split: str, n: int, start: int = 0, vein_share: float = 0.0) -> Path:
     """The rendered tip set at ``folder``, rendered first if it is not there."""
     from rvc.sim.datasets import HELDOUT_SEEDS, TRAIN_SEEDS, write_tip_set
 
     if (folder / "labels.jsonl").is_file() and len((folder / "labels.jsonl").read_text().splitlines()) >= n:
         return folder
     seeds = TRAIN_SEEDS if split == "train" else HELDOUT_SEEDS
-    return write_tip_set(load_scenario(), folder, n, seeds, progress=_progress(f"render {split} tips"))
+    return write_tip_set(load_scenario(), folder, n, seeds, start, progress=_progress(f"render {split} tips"),
+                         vein_share=vein_share)
 
 
 def _dataset(args) -> int:
     if args.kind == "puncture":
         return _puncture_dataset(args)
     n = args.n or 1500
-    _tip_set(Path(args.out), args.split, n)
-    print(f"tip set ({args.split}, {n} images) in {args.out}")
+    if not 0.0 <= args.vein_share <= 1.0:
+        raise ValueError(f"--vein-share must be in [0, 1], got {args.vein_share}")
+    _tip_set(Path(args.out), args.split, n, args.start or 0, args.vein_share)
+    print(f"tip set ({args.split}, {n} images, {100 * args.vein_share:.0f}% over veins along the needle) in {args.out}")
     return 0
 
 
@@ -350,8 +353,11 @@ def _eval(args) -> int:
     torch.set_num_threads(args.threads)
     scenario = load_scenario(args.scenario)
     detector = TipDetector(Path(args.weights) if args.weights else None)
-    samples = tip_samples(scenario, args.n, HELDOUT_SEEDS, start=args.start)
+    if not 0.0 <= args.vein_share <= 1.0:
+        raise ValueError(f"--vein-share must be in [0, 1], got {args.vein_share}")
+    samples = tip_samples(scenario, args.n, HELDOUT_SEEDS, start=args.start, vein_share=args.vein_share)
     result = {"kind": "tip", "scenario": args.scenario or "default", "heldout_seeds": f"{HELDOUT_SEEDS.start}+{args.start}",
+              "vein_share": args.vein_share,
               **evaluate_tip(detector, samples, np.random.default_rng(args.start))}
     for mode in ("track", "acquire"):
         m = result[mode]
@@ -441,8 +447,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("kind", choices=["tip", "puncture"])
     d.add_argument("--split", choices=["train", "heldout"], default="train", help="seed range: never shared")
     d.add_argument("--n", type=int, default=None, help="images (tip: 1500) or events (puncture: 220 train, 50 heldout)")
-    d.add_argument("--start", type=int, default=None, help="puncture: offset into the split's seed range "
-                   f"(default {PUNCTURE_SEED_OFFSET}; writers on disjoint offsets can share --out)")
+    d.add_argument("--start", type=int, default=None, help="offset into the split's seed range (tip: default 0, "
+                   f"puncture: default {PUNCTURE_SEED_OFFSET}; puncture writers on disjoint offsets can share --out)")
+    d.add_argument("--vein-share", type=float, default=0.0, help="tip: share of images with the tip where a "
+                   "procedure puts it, near a vein running along the needle (the rest anywhere in the field)")
     d.add_argument("--out", required=True)
     d.set_defaults(func=_dataset)
 
@@ -473,6 +481,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--n", type=int, default=300, help="images (tip) or sequences (contact, puncture: use 50)")
     e.add_argument("--start", type=int, default=1000, help="offset into the held-out seed range")
     e.add_argument("--weights", default=None)
+    e.add_argument("--vein-share", type=float, default=0.0, help="tip: share of images with the tip near a vein "
+                   "running along the needle, as in a procedure (see rvc dataset tip)")
     e.add_argument("--set", default=None, help="puncture: score on this rendered held-out set (rvc dataset puncture --split heldout) instead of rendering fresh sequences")
     e.add_argument("--threads", type=int, default=2)
     e.add_argument("--out", required=True, help="metrics JSON")

@@ -55,3 +55,33 @@ def test_raster_height_matches_surface():
             expect = eye.surface_z(p) - eye.retina_z(*p)
             assert abs(height[j, i] - expect) < 0.25 * v.radius.max()
             assert vid[j, i] >= 0
+
+
+def test_vein_points_along_a_heading_are_on_veins_running_that_way():
+    eye = Eye(EyeConfig(), 3)
+    heading = np.array([1.0, 0.0])
+    pts, radii = eye.vein_points_along(heading, min_cos=0.9)
+    assert len(pts) > 0 and len(pts) == len(radii)
+    for p, r in zip(pts[::7], radii[::7]):
+        hit = eye.nearest_vessel(p)
+        assert hit is not None and hit.distance < 1e-9 and eye.vessels[hit.index].kind == VEIN
+        assert abs(hit.tangent @ heading) > 0.85  # the segment's tangent; the sampled one may differ a little
+        assert abs(hit.radius - r) < 2e-6
+
+
+def test_tip_placements_near_veins_when_asked():
+    from rvc.config import load_scenario
+    from rvc.sim.datasets import random_needle_joints
+    from rvc.sim.world import SimWorld
+
+    world = SimWorld(load_scenario(), render=False)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        world.place_needle(random_needle_joints(world, rng, vein_share=1.0))
+        pose = world.tip_pose
+        heading = pose.rotation[:2, 2] / np.linalg.norm(pose.rotation[:2, 2])
+        across = np.array([-heading[1], heading[0]])
+        pts, radii = world.eye.vein_points_along(heading)
+        d = pose.translation[:2] - pts
+        # within two radii across and 0.2 mm along the heading of a vein point running along it
+        assert np.any((np.abs(d @ across) <= 2 * radii + 1e-9) & (np.abs(d @ heading) <= 0.2e-3 + 1e-9))

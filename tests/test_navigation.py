@@ -107,7 +107,7 @@ def test_contact_stops_then_inserts_along_the_needle_axis():
     s, c = nav.step(s, obs(0.8, motion_done=False), P)
     assert s.phase is Phase.INSERT and c.motion == "none"
     s, c = nav.step(s, obs(0.9, puncture=True, motion_done=False), P)
-    assert s.phase is Phase.PUNCTURE and c.motion == "stop"
+    assert s.phase is Phase.PUNCTURE and c.motion == "stop" and s.message == "puncture (puncture network)"
     s, c = nav.step(s, obs(0.95), P)
     assert s.phase is Phase.HOLD and c.motion == "stop"
     s, c = nav.step(s, obs(1.0, request="retract"), P)
@@ -123,6 +123,16 @@ def test_insertion_cap_without_puncture_aborts():
     assert s.phase is Phase.INSERT
     s, c = nav.step(s, obs(1.5, motion_done=True), P)
     assert s.phase is Phase.ABORTED and "insertion cap" in s.message and c.motion == "stop"
+
+
+def test_the_tip_vanishing_into_the_vein_stops_the_insertion_saying_so():
+    s, _ = lowering()
+    s, _ = run(s, [obs(0.5, contact=True), obs(0.7)])
+    assert s.phase is Phase.INSERT
+    s, c = nav.step(s, obs(0.8, retreat_puncture=True, motion_done=False), P)
+    assert s.phase is Phase.PUNCTURE and c.motion == "stop" and s.message == "puncture (tip vanished into the vein)"
+    s, c = nav.step(s, obs(0.85), P)
+    assert s.phase is Phase.HOLD and c.motion == "stop"
 
 
 def test_tip_slide_ends_the_lowering_saying_which_cue_fired():

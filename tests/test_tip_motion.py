@@ -1,11 +1,12 @@
-"""The unexplained-tip-motion contact cue (rvc/perception/tip_motion.py): quiet while the
+"""The tip-motion cues (rvc/perception/tip_motion.py): the contact cue is quiet while the
 tip moves as the robot's travel explains, fires when it slides, ignores doubtful
-estimates and detector glitches."""
+estimates and detector glitches; the puncture cue fires when the tip estimate falls
+back along the needle and stays there, not on a glitch or a tip that keeps up."""
 
 import numpy as np
 import pytest
 
-from rvc.perception.tip_motion import UnexplainedTipMotion
+from rvc.perception.tip_motion import TipRetreat, UnexplainedTipMotion
 from rvc.types import TipEstimate
 
 J = 136e3 * np.eye(2)  # px per m of robot XY (136 px/mm)
@@ -72,3 +73,46 @@ def test_an_xy_move_between_lowering_steps_is_explained_by_the_medians_of_the_sa
         u = 320.0 + J[0, 0] * xyz[0] + rng.normal(0, 0.3)
         fired.append(det.update(TipEstimate(u, 240.0, 0.9, i / 30), xyz, J, 1e-3 - xyz[2]).fired)
     assert not any(fired)
+
+
+AXIS = np.array([np.cos(np.radians(30)), 0.0, -np.sin(np.radians(30))])  # insertion: forward (+u) and down
+STEP = 0.05e-3 / 30 * AXIS  # 0.05 mm/s at 30 Hz
+
+
+def _insert(det, n, retreat_at=None, retreat_px=10.0, back_after=None, lag=0.0, noise=0.5, seed=0):
+    """Frames of an insertion along AXIS; from frame ``retreat_at`` the estimate sits ``retreat_px``
+    behind the tip (until ``back_after``); ``lag`` px per frame of tip falling behind the robot (tenting)."""
+    rng = np.random.default_rng(seed)
+    xyz, out = np.array([0.0, 0.0, -1e-3]), []
+    for i in range(n):
+        xyz = xyz + STEP
+        u = 320.0 + J[0, 0] * xyz[0] - lag * i + rng.normal(0, noise)
+        if retreat_at is not None and retreat_at <= i < (back_after if back_after is not None else n):
+            u -= retreat_px
+        out.append(det.update(TipEstimate(u, 240.0 + rng.normal(0, noise), 0.8, i / 30), xyz, AXIS, J))
+    return out
+
+
+def test_retreat_is_quiet_while_the_tip_keeps_up_or_lags_in_tenting():
+    assert not any(r.fired for r in _insert(TipRetreat(), 90))
+    assert not any(r.fired for r in _insert(TipRetreat(), 90, lag=0.1))  # 9 px of lag, but gradual
+
+
+def test_retreat_fires_within_a_few_frames_of_the_tip_vanishing():
+    readings = _insert(TipRetreat(), 90, retreat_at=50)
+    first = next(i for i, r in enumerate(readings) if r.fired)
+    assert 50 <= first <= 50 + 3
+    assert readings[first].retreat_px == pytest.approx(10.0, abs=2.0)
+
+
+def test_retreat_ignores_a_two_frame_glitch_and_doubtful_frames():
+    assert not any(r.fired for r in _insert(TipRetreat(), 90, retreat_at=50, back_after=52))
+    det = TipRetreat()
+    assert det.update(TipEstimate(1.0, 1.0, 0.05, 0.0), np.zeros(3), AXIS, J).retreat_px is None
+
+
+def test_retreat_rejects_bad_parameters():
+    with pytest.raises(ValueError, match="tip-retreat"):
+        TipRetreat(threshold_px=0.0)
+    with pytest.raises(ValueError, match="tip-retreat"):
+        TipRetreat(consecutive=0)

@@ -23,7 +23,7 @@ def evaluate_tip(detector: TipDetector, samples, rng: np.random.Generator) -> di
         ac = detector.acquire(frame)
         t_acq = time.perf_counter() - t0
         rows.append((np.hypot(tr.u - u, tr.v - v), tr.confidence, np.hypot(ac.u - u, ac.v - v), ac.confidence,
-                     meta["height_um"], t_track, t_acq))
+                     meta["height_um"], t_track, t_acq, float(meta.get("over_vein", False))))
     a = np.array(rows)
     out = {"n": len(a), "reacquire_below": detector.reacquire_below}
     for name, col, conf in (("track", 0, 1), ("acquire", 2, 3)):
@@ -36,10 +36,13 @@ def evaluate_tip(detector: TipDetector, samples, rng: np.random.Generator) -> di
             "confident_p95_px": float(np.percentile(err[ok], 95)) if ok.any() else None,
             "median_ms": float(np.median(a[:, 5 if name == "track" else 6]) * 1e3),
         }
-    bands = [(-100, 0, "pressing"), (0, 150, "0-150 um"), (150, 600, "150-600 um"), (600, 5000, "over 600 um")]
-    out["track_by_height"] = {
-        label: {"n": int(m.sum()), "median_px": float(np.median(a[m, 0])), "p95_px": float(np.percentile(a[m, 0], 95)),
+    def track_on(m):
+        return {"n": int(m.sum()), "median_px": float(np.median(a[m, 0])), "p95_px": float(np.percentile(a[m, 0], 95)),
                 "low_confidence_rate": float((a[m, 1] < detector.reacquire_below).mean())}
-        for lo, hi, label in bands if (m := (a[:, 4] >= lo) & (a[:, 4] < hi)).any()
-    }
+
+    bands = [(-100, 0, "pressing"), (0, 150, "0-150 um"), (150, 600, "150-600 um"), (600, 5000, "over 600 um")]
+    out["track_by_height"] = {label: track_on(m) for lo, hi, label in bands if (m := (a[:, 4] >= lo) & (a[:, 4] < hi)).any()}
+    # the tip over a vein (the procedure's case, hardest to see) and elsewhere
+    out["track_by_site"] = {label: track_on(m) for label, m in (("over a vein", a[:, 7] > 0), ("elsewhere", a[:, 7] == 0))
+                            if m.any()}
     return out

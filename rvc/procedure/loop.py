@@ -31,7 +31,7 @@ from rvc.control.rcm_trajectory import RcmTrajectoryOptimizer, Trajectory, rcm_e
 from rvc.control.tracker import TrajectoryTracker
 from rvc.interfaces import ContactDetector, Microscope, PunctureDetector, Robot, TipDetector
 from rvc.perception.retina_motion import RetinaMotion
-from rvc.perception.tip_motion import CONTACT_WINDOW_M, UnexplainedTipMotion
+from rvc.perception.tip_motion import CONTACT_WINDOW_M, TipRetreat, UnexplainedTipMotion
 from rvc.procedure import navigation as nav
 from rvc.procedure.safety import SafetyLimits, SafetyMonitor
 from rvc.robot.kinematics import SherKinematics
@@ -51,6 +51,7 @@ class ProcedureLoop:
         self.tip_detector, self.contact_detector, self.puncture_detector = tip, contact, puncture
         self.params = params or nav.ProcedureParams()
         self.slide_detector = UnexplainedTipMotion(self.params.contact_slide_px, window_m=CONTACT_WINDOW_M)
+        self.retreat_detector = TipRetreat(self.params.puncture_retreat_px)
         self.kin = kin or SherKinematics()
         self.optimizer = optimizer or RcmTrajectoryOptimizer(n_traj=self.params.n_traj)
         self.tracker = TrajectoryTracker(self.kin)
@@ -71,6 +72,7 @@ class ProcedureLoop:
         self._last_tip = None
         self._ncc = None
         self._slide = None
+        self._retreat = None
         self._puncture = None
         self._solve_ms: float | None = None
         self._retina: RetinaMotion | None = None  # reference: the frame at Start
@@ -233,11 +235,14 @@ class ProcedureLoop:
         self._slide = self.slide_detector.update(tip, pose_frame.translation, self.state.servo.J,
                                                  self.state.lower_start_z - pose_frame.translation[2]) if (
             self.state.contact_armed and phase is nav.Phase.LOWER) else None
+        self._retreat = self.retreat_detector.update(tip, pose_frame.translation, pose_frame.rotation[:, 2],
+                                                     self.state.servo.J) if phase is nav.Phase.INSERT else None
         obs = nav.Observation(
             t=frame.t, tip_xyz=pose_frame.translation.copy(), tip_axis=pose_frame.rotation[:, 2].copy(), tip=tip,
             contact=bool(self._ncc is not None and self._ncc.contact),
             slide_contact=bool(self._slide is not None and self._slide.fired),
             puncture=bool(self._puncture is not None and self._puncture.punctured),
+            retreat_puncture=bool(self._retreat is not None and self._retreat.fired),
             motion_done=self._motion_done(js.q), request=request, goal_shift_px=self._goal_shift)
         self.state, cmd = nav.step(self.state, obs, p)
         self._solve_ms = None
@@ -277,6 +282,7 @@ class ProcedureLoop:
             self.slide_detector.reset()
         if cmd.start_puncture:
             self.puncture_detector.reset()
+            self.retreat_detector.reset()
         if cmd.motion == "stop":
             self._stop_motion()
         elif cmd.motion == "move":
@@ -310,6 +316,7 @@ class ProcedureLoop:
             "ncc_roi": None if self._ncc is None else list(self._ncc.roi),
             "tip_slide_px": None if self._slide is None else self._slide.motion_px,
             "puncture_probability": None if self._puncture is None else self._puncture.probability,
+            "tip_retreat_px": None if self._retreat is None else self._retreat.retreat_px,
             "q": js.q.tolist(),
             "tip_m": pose.translation.tolist(),
             "rcm_error_um": None if rcm is None else rcm * 1e6,

@@ -50,6 +50,7 @@ class ProcedureParams:
     n_traj: int = 64  # trajectory waypoints
     gamma: float = 0.18  # NCC contact threshold
     contact_slide_px: float = 2.5  # second contact cue: unexplained tip motion over the last 40 um of lowering
+    puncture_retreat_px: float = 4.0  # second puncture cue: the tip estimate falls this far back along the needle
     mpc: bool = True  # re-plan every cycle (and re-target the XY servo every frame)
     align_speed_m_s: float = 0.5e-3
     lower_speed_m_s: float = 0.2e-3
@@ -103,6 +104,7 @@ class Observation:
     contact: bool = False  # NCC detector fired on this frame
     slide_contact: bool = False  # the tip slid in the image while the robot only descended (tip_motion.py)
     puncture: bool = False  # puncture detector fired on this frame
+    retreat_puncture: bool = False  # the tip vanished into the vein: its estimate fell back along the needle
     motion_done: bool = True  # the tracker has reached the current waypoint and is at rest
     request: str | None = None  # operator: start, stop, estop, retract, reset
     goal_shift_px: tuple[float, float] = (0.0, 0.0)  # image motion of the retina since Start (the goal moves with it)
@@ -333,8 +335,9 @@ def _contact(state: NavState, obs: Observation, params: ProcedureParams):
 
 
 def _insert(state: NavState, obs: Observation, params: ProcedureParams):
-    if obs.puncture:
-        return _enter(state, Phase.PUNCTURE, obs.t, "puncture", waypoint=None, message=""), Command("stop")
+    if obs.puncture or obs.retreat_puncture:
+        cue = "puncture network" if obs.puncture else "tip vanished into the vein"
+        return _enter(state, Phase.PUNCTURE, obs.t, "puncture", waypoint=None, message=f"puncture ({cue})"), Command("stop")
     if obs.motion_done and obs.t - state.phase_t > 0.5:
         return abort(state, obs.t, f"insertion cap of {params.max_insertion_m * 1e6:.0f} um reached "
                                     "without a detected puncture")

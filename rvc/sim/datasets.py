@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from rvc.config import Scenario
+from rvc.sim.eye import VEIN
 from rvc.sim.microscope import project
 from rvc.sim.world import SimWorld
 
@@ -42,11 +43,25 @@ def random_scenario(base: Scenario, rng: np.random.Generator) -> Scenario:
     return dataclasses.replace(base, seed=int(rng.integers(0, 2**31 - 1)), eye=eye, microscope=mic, faults=())
 
 
-def random_needle_joints(world: SimWorld, rng: np.random.Generator) -> np.ndarray:
-    """Joints that put the tip somewhere over the field, from high above to pressing."""
+def random_needle_joints(world: SimWorld, rng: np.random.Generator, vein_share: float = 0.0) -> np.ndarray:
+    """Joints that put the tip somewhere over the field, from high above to pressing.
+
+    With probability ``vein_share`` the tip is put where a procedure puts it instead: within
+    two radii across and 0.2 mm along the needle's heading from a vein that runs along it (the sites
+    :func:`rvc.trials.campaign.simulated_click` picks), where a thin needle over a dark vein
+    is hardest to see."""
     q = np.zeros(5)
     q[3:] = np.deg2rad(rng.uniform(-12, 12, 2))
-    q[:2] = world.camera_state.center_w[:2] - world.kin.tip_pose(q).translation[:2] + rng.uniform(-2.2e-3, 2.2e-3, 2)
+    xy = world.camera_state.center_w[:2] + rng.uniform(-2.2e-3, 2.2e-3, 2)
+    if vein_share > 0 and rng.uniform() < vein_share:
+        pose = world.kin.tip_pose(q)
+        heading = pose.rotation[:2, 2] / np.linalg.norm(pose.rotation[:2, 2])
+        points, radii = world.eye.vein_points_along(heading)
+        if len(points):
+            k = int(rng.integers(len(points)))
+            across = np.array([-heading[1], heading[0]])
+            xy = points[k] + rng.uniform(-2, 2) * radii[k] * across + rng.uniform(-0.2e-3, 0.2e-3) * heading
+    q[:2] = xy - world.kin.tip_pose(q).translation[:2]
     band = rng.choice(4, p=[0.1, 0.4, 0.3, 0.2])
     height = [rng.uniform(-60e-6, 0), rng.uniform(0, 150e-6), rng.uniform(150e-6, 600e-6), rng.uniform(600e-6, 1.6e-3)][band]
     tip = world.kin.tip_pose(q).translation
@@ -54,8 +69,9 @@ def random_needle_joints(world: SimWorld, rng: np.random.Generator) -> np.ndarra
     return q
 
 
-def tip_samples(base: Scenario, n: int, seeds: range, start: int = 0, per_world: int = 30):
-    """Yield ``n`` (image RGB uint8, tip (u, v), meta) samples; worlds from ``seeds[start:]``."""
+def tip_samples(base: Scenario, n: int, seeds: range, start: int = 0, per_world: int = 30, vein_share: float = 0.0):
+    """Yield ``n`` (image RGB uint8, tip (u, v), meta) samples; worlds from ``seeds[start:]``;
+    ``vein_share``: see :func:`random_needle_joints`."""
     made, k = 0, start
     while made < n:
         rng = np.random.default_rng(seeds[k])
@@ -64,7 +80,7 @@ def tip_samples(base: Scenario, n: int, seeds: range, start: int = 0, per_world:
         for _ in range(per_world):
             if made >= n:
                 break
-            world.place_needle(random_needle_joints(world, rng))
+            world.place_needle(random_needle_joints(world, rng, vein_share))
             t = float(rng.uniform(0, 60))
             scene = world.render_scene(t)
             tip = world.tissue.state.tip
@@ -73,16 +89,20 @@ def tip_samples(base: Scenario, n: int, seeds: range, start: int = 0, per_world:
                 continue
             image = world.renderer.render(scene, world.camera_state)
             height = float(tip[2] - world.eye.surface_z(tip[:2]))
+            hit = world.eye.nearest_vessel(tip[:2])
             yield image, (float(u), float(v)), {"world_seed": seeds[k - 1], "height_um": height * 1e6,
-                                                  "contact": world.tissue.state.phase != "free"}
+                                                  "contact": world.tissue.state.phase != "free",
+                                                  "over_vein": bool(hit is not None and hit.distance < hit.radius
+                                                                    and world.eye.vessels[hit.index].kind == VEIN)}
             made += 1
 
 
-def write_tip_set(base: Scenario, out: Path, n: int, seeds: range, start: int = 0, progress=None) -> Path:
+def write_tip_set(base: Scenario, out: Path, n: int, seeds: range, start: int = 0, progress=None,
+                  vein_share: float = 0.0) -> Path:
     """Render a tip set to ``out``: ``img_NNNNN.png`` and ``labels.jsonl``."""
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "labels.jsonl", "w") as f:
-        for i, (image, (u, v), meta) in enumerate(tip_samples(base, n, seeds, start)):
+        for i, (image, (u, v), meta) in enumerate(tip_samples(base, n, seeds, start, vein_share=vein_share)):
             name = f"img_{i:05d}.png"
             cv2.imwrite(str(out / name), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
             f.write(json.dumps({"file": name, "u": u, "v": v, **meta}) + "\n")

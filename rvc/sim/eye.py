@@ -106,6 +106,22 @@ class Eye:
         tangent = d[j] / np.sqrt(self._seg_len2[i])
         return VesselHit(int(self._seg_vessel[i]), float(dist[j]), radius, proj[j], tangent)
 
+    def vein_points_along(self, heading, min_cos: float = 0.7) -> tuple[np.ndarray, np.ndarray]:
+        """Centreline points (N, 2) of the veins where they run along the XY direction
+        ``heading`` (|cos| of the angle above ``min_cos``: the sites a surgeon cannulates
+        with a needle coming from that side), and the outer radius at each."""
+        h = np.asarray(heading, float)[:2]
+        h = h / np.linalg.norm(h)
+        pts, radii = [np.zeros((0, 2))], [np.zeros(0)]
+        for v in self.vessels:
+            if v.kind != VEIN:
+                continue
+            tang = np.gradient(v.xy, axis=0)
+            along = np.abs(tang @ h) / np.linalg.norm(tang, axis=1) > min_cos
+            pts.append(v.xy[along])
+            radii.append(v.radius[along])
+        return np.concatenate(pts), np.concatenate(radii)
+
     # --------------------------------------------------------------- raster maps
     def rasterize(self, texel_m: float):
         """Maps for the renderer over the vessel region, texel (0, 0) at ``origin_xy``.

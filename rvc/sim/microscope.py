@@ -38,6 +38,8 @@ Everything is deterministic in (eye, seed, scene, camera).
 
 from __future__ import annotations
 
+import struct
+import zlib
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -684,8 +686,8 @@ class MicroscopeRenderer:
         self._composite_needle(frame, gain)
         if popping:
             self._draw_pop_flash(frame, gain, scene, cam, off)
-        frame_key = int(round(scene.t * 1e6)) & 0xFFFFFFFF  # the noise is seeded per frame time
-        oy = int(np.random.default_rng([self.seed, 0x5E45, frame_key]).integers(0, NOISE_PAD))
+        # the noise band is chosen by a hash of the seed and the frame time (a generator per frame costs 0.2 ms)
+        oy = zlib.crc32(struct.pack("<qq", self.seed, int(round(scene.t * 1e6)))) % NOISE_PAD
         return self._sensor_and_codec(frame, oy)
 
     def _sensor_and_codec(self, frame: np.ndarray, oy: int) -> np.ndarray:
@@ -895,8 +897,8 @@ class MicroscopeRenderer:
         x1, y1, x2, y2 = cv.fbox
         acc, sacc = cv.fine[0][y1:y2, x1:x2], cv.fine[1][y1:y2, x1:x2]
         roi = frame[y1:y2, x1:x2]
-        keep = _keep(sacc, acc[..., 3])
-        cv2.multiply(roi, cv2.merge([keep, keep, keep]), dst=roi)
+        keep = _keep(sacc, cv2.extractChannel(acc, 3))
+        cv2.multiply(roi, cv2.cvtColor(keep, cv2.COLOR_GRAY2BGR), dst=roi)
         cv2.add(roi, cv2.multiply(cv2.cvtColor(acc, cv2.COLOR_BGRA2BGR), gain[y1:y2, x1:x2], scale=1.0 / GAIN_CODE,
                                   dtype=cv2.CV_32F), dst=roi)
         acc[...] = 0

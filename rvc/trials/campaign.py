@@ -24,7 +24,6 @@ from rvc.config import Scenario
 from rvc.control.rcm_trajectory import rcm_error_m
 from rvc.procedure.loop import ProcedureLoop
 from rvc.procedure.navigation import Phase, ProcedureParams
-from rvc.sim.eye import VEIN
 from rvc.sim.microscope import project
 from rvc.sim.world import SimWorld
 from rvc.trials.report import write_report
@@ -52,19 +51,14 @@ def simulated_click(world: SimWorld, rng: np.random.Generator) -> tuple[np.ndarr
 
     Returns the point on the vein's top surface (world, m) and its pixel.
     """
-    heading = world.tip_pose.rotation[:2, 2] / np.linalg.norm(world.tip_pose.rotation[:2, 2])
+    heading = world.tip_pose.rotation[:2, 2]
     points, pixels = [], []
-    for v in world.eye.vessels:
-        if v.kind != VEIN:
-            continue
-        tang = np.gradient(v.xy, axis=0)
-        tang /= np.linalg.norm(tang, axis=1, keepdims=True)
-        for x, y in v.xy[np.abs(tang @ heading) > 0.7]:
-            p = np.array([x, y, world.eye.surface_z((x, y))])
-            u, vv = project(world.camera_state, p[None])[0]
-            if EDGE_PX <= u <= 640 - EDGE_PX and EDGE_PX <= vv <= 480 - EDGE_PX:
-                points.append(p)
-                pixels.append((u, vv))
+    for x, y in world.eye.vein_points_along(heading)[0]:
+        p = np.array([x, y, world.eye.surface_z((x, y))])
+        u, vv = project(world.camera_state, p[None])[0]
+        if EDGE_PX <= u <= 640 - EDGE_PX and EDGE_PX <= vv <= 480 - EDGE_PX:
+            points.append(p)
+            pixels.append((u, vv))
     if not points:
         raise RuntimeError(f"eye seed {world.scenario.seed}: no vein in view runs along the needle")
     k = int(rng.integers(len(points)))
