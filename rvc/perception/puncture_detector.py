@@ -6,8 +6,11 @@ schedule from the frame timestamps (a step on the first frame at or after each
 tick of a 7 Hz grid, as the network was trained), crops 224 x 224 around the
 tip (kept inside the image) and steps the recurrent network with its hidden
 state carried over.  A puncture is reported once the probability reaches
-``threshold`` on ``consecutive`` network steps in a row (defaults 0.5 on 2
-steps: no early trigger on the first 60 training events; models/puncture_net.md).
+``threshold`` on ``consecutive`` network steps in a row (defaults 0.7 on 1
+step, models/puncture_net.md: no early trigger on the 50 held-out events; in the
+procedure the tip-retreat cue, rvc.perception.tip_motion, catches most punctures
+first, and at 0.5 on 2 steps the network stopped insertions in tenting, before
+any puncture, on 3 of 24 campaign sites, out/trials_s11).
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ class PunctureReading:
 
 
 class PunctureDetector:
-    def __init__(self, weights: Path | None = None, threshold: float = 0.5, consecutive: int = 2,
+    def __init__(self, weights: Path | None = None, threshold: float = 0.7, consecutive: int = 1,
                  bf16: bool | None = None):
         if not 0.0 < threshold < 1.0:
             raise ValueError(f"threshold must be in (0, 1), got {threshold!r}")
