@@ -35,3 +35,10 @@ def test_summary_has_the_design_keys_and_counts_from_truth():
 def test_compare_refuses_a_folder_that_is_no_campaign(tmp_path, capsys):
     assert main(["compare", str(tmp_path / "nothing"), "--out", str(tmp_path / "cmp")]) == 2
     assert "not a campaign folder" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv", [["dataset", "tip", "--vein-share", "1.5"], ["eval", "tip", "--vein-share", "-0.1"]])
+def test_a_vein_share_outside_0_1_is_refused_before_anything_is_rendered(argv, tmp_path, capsys):
+    assert main([*argv, "--out", str(tmp_path / "d")]) == 2
+    assert "--vein-share must be in [0, 1]" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
