@@ -137,13 +137,18 @@ def _tip_set(folder: Path, split: str, n: int, start: int = 0, vein_share: float
                          vein_share=vein_share)
 
 
+def _vein_share(args) -> float:
+    """``--vein-share``, checked before anything is rendered."""
+    if not 0.0 <= args.vein_share <= 1.0:
+        raise ValueError(f"--vein-share must be in [0, 1], got {args.vein_share}")
+    return args.vein_share
+
+
 def _dataset(args) -> int:
     if args.kind == "puncture":
         return _puncture_dataset(args)
     n = args.n or 1500
-    if not 0.0 <= args.vein_share <= 1.0:
-        raise ValueError(f"--vein-share must be in [0, 1], got {args.vein_share}")
-    _tip_set(Path(args.out), args.split, n, args.start or 0, args.vein_share)
+    _tip_set(Path(args.out), args.split, n, args.start or 0, _vein_share(args))
     print(f"tip set ({args.split}, {n} images, {100 * args.vein_share:.0f}% over veins along the needle) in {args.out}")
     return 0
 
@@ -353,9 +358,7 @@ def _eval(args) -> int:
     torch.set_num_threads(args.threads)
     scenario = load_scenario(args.scenario)
     detector = TipDetector(Path(args.weights) if args.weights else None)
-    if not 0.0 <= args.vein_share <= 1.0:
-        raise ValueError(f"--vein-share must be in [0, 1], got {args.vein_share}")
-    samples = tip_samples(scenario, args.n, HELDOUT_SEEDS, start=args.start, vein_share=args.vein_share)
+    samples = tip_samples(scenario, args.n, HELDOUT_SEEDS, start=args.start, vein_share=_vein_share(args))
     result = {"kind": "tip", "scenario": args.scenario or "default", "heldout_seeds": f"{HELDOUT_SEEDS.start}+{args.start}",
               "vein_share": args.vein_share,
               **evaluate_tip(detector, samples, np.random.default_rng(args.start))}

@@ -52,16 +52,16 @@ def random_needle_joints(world: SimWorld, rng: np.random.Generator, vein_share: 
     is hardest to see."""
     q = np.zeros(5)
     q[3:] = np.deg2rad(rng.uniform(-12, 12, 2))
+    pose = world.kin.tip_pose(q)  # with the stages at zero
     xy = world.camera_state.center_w[:2] + rng.uniform(-2.2e-3, 2.2e-3, 2)
     if vein_share > 0 and rng.uniform() < vein_share:
-        pose = world.kin.tip_pose(q)
         heading = pose.rotation[:2, 2] / np.linalg.norm(pose.rotation[:2, 2])
         points, radii = world.eye.vein_points_along(heading)
         if len(points):
             k = int(rng.integers(len(points)))
             across = np.array([-heading[1], heading[0]])
             xy = points[k] + rng.uniform(-2, 2) * radii[k] * across + rng.uniform(-0.2e-3, 0.2e-3) * heading
-    q[:2] = xy - world.kin.tip_pose(q).translation[:2]
+    q[:2] = xy - pose.translation[:2]
     band = rng.choice(4, p=[0.1, 0.4, 0.3, 0.2])
     height = [rng.uniform(-60e-6, 0), rng.uniform(0, 150e-6), rng.uniform(150e-6, 600e-6), rng.uniform(600e-6, 1.6e-3)][band]
     tip = world.kin.tip_pose(q).translation
