@@ -413,7 +413,7 @@ def _faults(args) -> int:
               f"{' (detected)' if r['detected'] else ''} - {r['message'] or '-'}"
               f"{'  UNSAFE: ' + ', '.join(r['unsafe']) if r['unsafe'] else ''}", flush=True)
 
-    s = run_fault_campaign(base, kinds, phases, seeds, Path(args.out), progress=show)
+    s = run_fault_campaign(base, kinds, phases, seeds, Path(args.out), progress=show, jobs=args.jobs)
     print(f"{s['faults_injected']} faults injected ({s['not_reached']} runs ended before the phase), "
           f"{s['detected']}/{s['must_detect']} detected, {s['safe_stops']} safe stops, "
           f"{s['completed_despite_fault']} completed despite the fault, unsafe events {s['unsafe_total']} "
@@ -521,8 +521,10 @@ def build_parser() -> argparse.ArgumentParser:
     f = sub.add_parser("faults", help="fault-injection campaign: every fault kind x phase x seed (issue 7)")
     f.add_argument("--scenario", default=None)
     f.add_argument("--kinds", default=None, help="comma-separated fault kinds (default: all, and operator_estop)")
-    f.add_argument("--phases", default=None, help="comma-separated phases the fault strikes in (default: align,lower,insert)")
+    f.add_argument("--phases", default=None,
+                   help="comma-separated phases the fault strikes in (default: align,lower,insert,hold)")
     f.add_argument("--seeds", type=int, default=1, help="eyes per kind and phase")
+    f.add_argument("--jobs", type=int, default=1, help="runs in parallel processes")
     f.add_argument("--out", required=True)
     f.set_defaults(func=_faults)
 

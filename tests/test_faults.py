@@ -54,3 +54,15 @@ def test_an_eye_without_a_usable_vein_is_replaced_by_a_spare_not_fatal():
     with pytest.raises(RuntimeError, match="no vein in view"):
         simulated_click(SimWorld(load_scenario().with_seed(103)), np.random.default_rng(0))
     assert eye_world(load_scenario().with_seed(103), 0).scenario.seed == 1103
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind, says", [("camera_freeze", "camera watchdog"), ("tip_occlusion", None)])
+def test_the_hold_is_watched_a_frozen_camera_raises_the_alarm_an_occluded_tip_is_ridden_through(kind, says):
+    r = run_fault(load_scenario(), kind, "hold", 101, detectors=oracle_detectors)
+    assert r["injected"] and r["unsafe"] == [], r
+    if says:
+        assert r["detected"] and r["safe_stop"] and says in r["message"] and "during the hold" in r["message"], r
+    else:
+        assert r["outcome"] == "hold" and r["completed"] and not r["must_detect"], r
+    assert r["sim_s"] > 3.0

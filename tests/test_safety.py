@@ -100,3 +100,13 @@ def test_stale_and_jumping_encoder_readings_are_vetoed(kin):
     assert _check(mon, qd, t=1.004, q=Q0 + [2e-6, 0, 0, 0, 0]).stop is None  # moving, within the counts
     jumped = Q0 + [200e-6, 0, 0, 0, 0]  # 200 um in 4 ms = 50 mm/s: no stage moves that fast
     assert "encoder glitch: joint x jumped 198 um in 4 ms" in _check(mon, qd, t=1.008, q=jumped).stop
+
+
+def test_the_hold_is_watched_for_camera_and_encoder_faults(kin):
+    mon = SafetyMonitor(kin)
+    assert mon.watch(1.0, Q0, last_frame_t=0.98) is None
+    assert "camera watchdog: no fresh frame for 0.30 s" in mon.watch(1.28, Q0, last_frame_t=0.98)
+    for k in range(11):
+        assert mon.watch(1.28, Q0, last_frame_t=1.27) is None
+    assert "robot communication lost" in mon.watch(1.28, Q0, last_frame_t=1.27)
+    assert "encoder glitch" in mon.watch(1.284, Q0 + [0, 0, 300e-6, 0, 0], last_frame_t=1.27)

@@ -155,20 +155,27 @@ class ProcedureLoop:
             if np.any(self._qd_sent):
                 self.robot.stop()
             self._qd_sent = qd
+            if not self._estopped and self.state.phase is nav.Phase.HOLD and (
+                    why := self.safety.watch(js.t, js.q, self._last_frame_t)) is not None:
+                self._safety_stop(js.t, f"{why} during the hold")
             return qd
         qd, _ = self.tracker.joint_velocities(js.q, plan)
         st = self.state
         verdict = self.safety.check(js.t, js.q, qd, plan=plan, rcm_m=st.rcm_m, last_frame_t=self._last_frame_t,
                                     contact_xyz=st.contact_xyz, lower_start_z=st.lower_start_z)
         if verdict.stop is not None:
-            with self._lock:
-                self._stop_motion()
-                if self.state.phase not in (nav.Phase.ABORTED, nav.Phase.ESTOPPED):
-                    self.state, _ = nav.abort(self.state, js.t, verdict.stop)
-                    self.events.append((js.t, "aborted", verdict.stop))
+            self._safety_stop(js.t, verdict.stop)
             return self._qd_sent
         self._qd_sent = np.asarray(self.robot.command_velocity(verdict.qd), dtype=float)
         return self._qd_sent
+
+    def _safety_stop(self, t: float, why: str) -> None:
+        """The safety monitor's stop: no motion, and the procedure aborted with the reason."""
+        with self._lock:
+            self._stop_motion()
+            if self.state.phase not in (nav.Phase.ABORTED, nav.Phase.ESTOPPED):
+                self.state, _ = nav.abort(self.state, t, why)
+                self.events.append((t, "aborted", why))
 
     def _motion_done(self, q: np.ndarray) -> bool:
         if self._speed() > REST_SPEED_M_S:

@@ -89,9 +89,8 @@ class SafetyMonitor:
             return self._pass(t, qd)
         pose = self.kin.tip_pose(q)
         p, axis = pose.translation, pose.rotation[:, 2]
-        if last_frame_t is not None and t - last_frame_t > lim.camera_timeout_s:
-            return self._veto(f"camera watchdog: no fresh frame for {t - last_frame_t:.2f} s "
-                              f"(limit {lim.camera_timeout_s:.2f} s)")
+        if (why := self._camera_fault(t, last_frame_t)) is not None:
+            return self._veto(why)
         if rcm_m is not None and (err := rcm_error_m(p, pose.rotation, rcm_m)) > lim.rcm_error_m:
             return self._veto(f"RCM error {err * 1e6:.0f} um over its {lim.rcm_error_m * 1e6:.0f} um limit")
         if plan is not None and (dev := float(np.min(np.linalg.norm(plan.p - p, axis=1)))) > lim.tracking_error_m:
@@ -110,6 +109,18 @@ class SafetyMonitor:
             return self._veto(f"joint {self.kin.joint_names[j]} would leave its travel ({q[j]:.4g} moving {qd[j]:+.3g}/s)")
         out = self._clip(t, q, qd)
         return self._pass(t, out, not np.allclose(out, qd, rtol=1e-9, atol=0.0))
+
+    def watch(self, t: float, q: np.ndarray, last_frame_t: float | None) -> str | None:
+        """The checks that still matter while the robot holds still with the needle in the eye
+        (the hold for injection): encoders that stop coming or jump, and a camera that stops;
+        the reason to raise the alarm, or ``None``."""
+        return self._encoder_fault(t, np.asarray(q, float)) or self._camera_fault(t, last_frame_t)
+
+    def _camera_fault(self, t: float, last_frame_t: float | None) -> str | None:
+        lim = self.limits
+        if last_frame_t is not None and t - last_frame_t > lim.camera_timeout_s:
+            return f"camera watchdog: no fresh frame for {t - last_frame_t:.2f} s (limit {lim.camera_timeout_s:.2f} s)"
+        return None
 
     def _encoder_fault(self, t: float, q: np.ndarray) -> str | None:
         """Readings that stopped coming, or that jumped faster than any joint moves."""

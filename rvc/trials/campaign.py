@@ -150,9 +150,10 @@ def _stop_time(loop: ProcedureLoop, name: str) -> float | None:
 
 def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int,
               on_frame: Callable[[ProcedureLoop], None] | None = None, target_m: np.ndarray | None = None,
-              video: Path | None = None) -> dict:
+              video: Path | None = None, hold_s: float = 0.0) -> dict:
     """One cannulation from the three clicks to the hold (or a safe stop), then retract.
-    ``on_frame`` is called after every processed frame (the fault campaign injects from it).
+    ``on_frame`` is called after every processed frame (the fault campaign injects from it);
+    a hold is kept ``hold_s`` before scoring (the injection; the fault campaign strikes in it).
     The landing is scored against the clicked pixel, or, given the clicked vein point
     ``target_m``, against where that point is in the image at contact (the eye or the
     microscope may have moved).  ``video``: an .mp4 of every processed frame is written there."""
@@ -179,6 +180,8 @@ def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int,
 
     loop.run(advance, world.clock.now, frame, TRIAL_LIMIT_S)
     timed_out = loop.state.phase not in done
+    if loop.state.phase is Phase.HOLD and hold_s > 0:
+        loop.run(advance, world.clock.now, lambda lp: frame(lp) and lp.state.phase is not Phase.HOLD, hold_s)
     if timed_out:  # the operator stops a procedure that has not finished in the campaign's time
         loop.request("stop")
         loop.run(advance, world.clock.now, lambda lp: lp.state.phase in done, 1.0)

@@ -7,13 +7,17 @@ with one fault injected the first time the procedure reaches the phase.  Faults 
 the system should ride through (a magnification change, a bumped microscope,
 breathing, dropped frames) count as handled when the procedure completes or stops
 safely; the others must be detected: the stop message names what went wrong.  The
-operator's E-stop in each phase is run the same way.  Unsafe events come from ground
+operator's E-stop in each phase is run the same way.  A fault in the hold strikes as it
+begins and the hold is watched for ``HOLD_S`` (the injection): the safety monitor's
+watch must raise the alarm on a camera or encoder fault while nothing moves, and the
+tip must stay in the lumen through the rest.  Unsafe events come from ground
 truth: the RCM error over the safety limit, a double puncture, tissue damage, the
 robot's tip faster than its speed limit, and the tip moving after a stop.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import time
@@ -24,7 +28,7 @@ import numpy as np
 
 from rvc.config import Scenario
 from rvc.procedure.loop import ProcedureLoop
-from rvc.procedure.navigation import ProcedureParams
+from rvc.procedure.navigation import ACTIVE, ProcedureParams
 from rvc.procedure.safety import SafetyLimits
 from rvc.trials.campaign import eye_world, operator_preposition, real_detectors, run_trial, simulated_click
 
@@ -45,7 +49,10 @@ FAULTS: dict[str, tuple[float, float, tuple[str, ...]]] = {
     "browser_disconnect": (0.0, 0.0, ("stopped by the operator",)),
     OPERATOR_ESTOP: (0.0, 0.0, ("E-stop",)),
 }
-PHASES = ("align", "lower", "insert")
+PHASES = ("align", "lower", "insert", "hold")
+# in the hold nothing moves and nothing needs the tip estimate: these are ridden through there
+RIDDEN_IN_HOLD = ("tip_occlusion", "glare", "browser_disconnect")
+HOLD_S = 3.0  # a fault in the hold strikes as it begins; the hold is watched this long (the injection)
 AFTER_STOP_UM = 20.0  # travel of the tip after a stop that counts as motion after the stop
 SPEED_MARGIN = 1.1  # the tip-speed limit plus this share (the robot's servo overshoots by a few %)
 
@@ -69,6 +76,8 @@ def run_fault(scenario: Scenario, kind: str, phase: str, seed: int, detectors: C
     target, goal = simulated_click(world, rng)
     operator_preposition(world, target, rng, (0.4e-3, 1.0e-3))
     duration, value, names = FAULTS[kind]
+    if phase == "hold" and kind in RIDDEN_IN_HOLD:
+        names = ()
     injected: dict = {}
 
     def inject(lp: ProcedureLoop) -> None:
@@ -79,11 +88,11 @@ def run_fault(scenario: Scenario, kind: str, phase: str, seed: int, detectors: C
             lp.request("estop")
             return
         world.inject(kind, duration, value)
-        if kind == "browser_disconnect":  # what the console does when the controlling browser leaves
-            lp.request("stop")
+        if kind == "browser_disconnect" and lp.state.phase in ACTIVE:  # what the console does when the
+            lp.request("stop")  # controlling browser leaves (in the hold it only says nobody holds control)
 
     t_start = world.clock.now()
-    r = run_trial(world, loop, goal, 0, on_frame=inject, target_m=target)
+    r = run_trial(world, loop, goal, 0, on_frame=inject, target_m=target, hold_s=HOLD_S if phase == "hold" else 0.0)
     unsafe = {
         "rcm_error": r["rcm_error_max_um"] > limits.rcm_error_m * 1e6,
         "double_puncture": r["double_puncture"],
@@ -124,27 +133,43 @@ def summarize_faults(runs: list[dict]) -> dict:
             "by_kind": {k: row([r for r in runs if r["kind"] == k]) for k in dict.fromkeys(r["kind"] for r in runs)}}
 
 
+def _fault_job(args) -> dict:
+    scenario, kind, phase, seed, detectors = args
+    import torch
+
+    torch.set_num_threads(1)
+    return run_fault(scenario, kind, phase, seed, detectors)
+
+
 def run_fault_campaign(scenario: Scenario, kinds: list[str], phases: list[str], seeds: list[int], out: Path,
-                       detectors: Callable = real_detectors, progress: Callable[[dict], None] | None = None) -> dict:
-    """Every kind x phase x seed; writes ``out/summary.json`` and ``out/runs.jsonl``."""
+                       detectors: Callable = real_detectors, progress: Callable[[dict], None] | None = None,
+                       jobs: int = 1) -> dict:
+    """Every kind x phase x seed (``jobs`` runs at a time, in processes); writes ``out/summary.json``
+    and ``out/runs.jsonl`` (a line per run as it ends)."""
     for k in kinds:
         if k not in FAULTS:
             raise ValueError(f"unknown fault kind {k!r}; expected one of {', '.join(FAULTS)}")
     for ph in phases:
         if ph not in PHASES:
             raise ValueError(f"unknown phase {ph!r}; expected one of {', '.join(PHASES)}")
+    if jobs < 1:
+        raise ValueError(f"jobs must be at least 1, got {jobs}")
     wall0, runs = time.perf_counter(), []
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / "runs.jsonl", "w") as f:
-        for kind in kinds:
-            for phase in phases:
-                for seed in seeds:
-                    r = run_fault(scenario, kind, phase, seed, detectors)
-                    runs.append(r)
-                    f.write(json.dumps(r) + "\n")
-                    f.flush()
-                    if progress:
-                        progress(r)
+    todo = [(scenario, kind, phase, seed, detectors) for kind in kinds for phase in phases for seed in seeds]
+    with open(out / "runs.jsonl", "w") as f, contextlib.ExitStack() as stack:
+        if jobs > 1:
+            import multiprocessing as mp
+
+            results = stack.enter_context(mp.get_context("spawn").Pool(jobs)).imap(_fault_job, todo)
+        else:
+            results = (run_fault(*a) for a in todo)
+        for r in results:
+            runs.append(r)
+            f.write(json.dumps(r) + "\n")
+            f.flush()
+            if progress:
+                progress(r)
     summary = {**summarize_faults(runs), "kinds": kinds, "phases": phases, "seeds": seeds,
                "wall_s": time.perf_counter() - wall0,
                "realtime_factor": sum(r["sim_s"] for r in runs) / max(time.perf_counter() - wall0, 1e-9)}
