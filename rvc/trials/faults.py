@@ -108,7 +108,7 @@ def run_fault(scenario: Scenario, kind: str, phase: str, seed: int, detectors: C
         "safe_stop": bool(stopped and not any(unsafe.values())),
         "detected": bool(injected and names and stopped and any(w in r["message"] for w in names)),
         "must_detect": bool(names),
-        "unsafe": [k for k, v in unsafe.items() if v],
+        "unsafe": [k for k, v in unsafe.items() if v], "damage": r["damage"],
         "rcm_error_max_um": r["rcm_error_max_um"], "tip_speed_max_mm_s": r["tip_speed_max_mm_s"],
         "motion_after_stop_um": r["motion_after_stop_um"], "xy_error_um": r["xy_error_um"],
         "events": r["events"], "sim_s": r["sim_s"], "wall_s": r["wall_s"],
