@@ -45,7 +45,9 @@ def test_no_update_without_significant_motion_in_both_spaces():
     est = observe(BroydenJacobian.initial(), [0, 0], [100, 100], params)
     same = observe(est, [1e-6, 0], [140, 100], params)  # image moved, robot did not (e.g. Z motion)
     assert same.updates == 0 and np.array_equal(same.J, est.J)
-    moved = observe(est, [50e-6, 0], [107, 100], params)
+    small = observe(est, [50e-6, 0], [107, 100], params)  # a few pixels: mostly the tracker's scatter
+    assert small.updates == 0
+    moved = observe(est, [150e-6, 0], [120, 100], params)
     assert moved.updates == 1
 
 
@@ -58,7 +60,7 @@ def test_ill_conditioned_jacobian_falls_back_to_the_last_good_one():
     # A Broyden update that makes J singular keeps the previous Jacobian as the fallback
     K, project = camera(180.0, 136.33)
     est = observe(BroydenJacobian.initial(), [0, 0], project(np.zeros(2)), params)
-    est = observe(est, [100e-6, 0], project(np.array([100e-6, 0])), params)
+    est = observe(est, [200e-6, 0], project(np.array([200e-6, 0])), params)
     assert np.linalg.cond(est.J) > params.max_condition
     np.testing.assert_allclose(est.last_good, BroydenJacobian.initial().J)
 

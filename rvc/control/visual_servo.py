@@ -46,11 +46,18 @@ class BroydenJacobian:
 
 @dataclass(frozen=True)
 class ServoParams:
-    """Broyden step size (Table II beta) and what counts as significant motion."""
+    """Broyden step size (Table II beta) and what counts as significant motion.
+
+    The tip network's estimates scatter by 1-3 px with outliers beyond; an update from a
+    move of a few pixels learns mostly that scatter.  Replaying ``observe`` over the
+    alignments recorded in three 24-trial campaigns (sessions 6-7, script, not a
+    command) against the simulator's true Jacobian: relative error median 0.60 / p90 1.79
+    with 15 um and 1.5 px, 0.22 / 0.71 with 50 um and 5 px, 0.14 / 0.40 with 120 um and 8 px,
+    0.11 / 0.46 with 120 um and 12 px, 0.25 / 0.57 with 160 um and 16 px."""
 
     beta: float = 0.5
-    min_robot_motion_m: float = 15e-6
-    min_image_motion_px: float = 1.5
+    min_robot_motion_m: float = 120e-6
+    min_image_motion_px: float = 10.0
     max_condition: float = 50.0
 
     def __post_init__(self):
