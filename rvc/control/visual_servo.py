@@ -53,7 +53,8 @@ class ServoParams:
     alignments recorded in three 24-trial campaigns (sessions 6-7, script, not a
     command) against the simulator's true Jacobian: relative error median 0.60 / p90 1.79
     with 15 um and 1.5 px, 0.22 / 0.71 with 50 um and 5 px, 0.14 / 0.40 with 120 um and 8 px,
-    0.11 / 0.46 with 120 um and 12 px, 0.25 / 0.57 with 160 um and 16 px."""
+    0.14 / 0.40 with 120 um and 10 px (these defaults), 0.11 / 0.46 with 120 um and 12 px,
+    0.25 / 0.57 with 160 um and 16 px."""
 
     beta: float = 0.5
     min_robot_motion_m: float = 120e-6
