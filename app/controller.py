@@ -249,3 +249,44 @@ class Controller(SnapshotThread):
             events=tuple(lp.events),
             error=self._error,
         )
+
+
+def estop_latency(scenario: Scenario, samples: int = 10, detectors=real_detectors) -> dict:
+    """Issue 7: how long the API's E-stop (what the browser's button, the keyboard shortcut and a
+    lost controlling browser call) takes to zero the commanded velocity, measured on the console's
+    own controller thread while a procedure moves the robot; ``samples`` procedures, each
+    started, stopped while aligning and reset."""
+    from rvc.trials.campaign import simulated_click
+
+    if samples < 1:
+        raise ValueError(f"samples must be at least 1, got {samples}")
+    ctrl = Controller(scenario, detectors=detectors)
+    ctrl.start()
+    robot, ms = ctrl.world.robot, []
+
+    def wait(cond, what: str) -> None:
+        deadline = time.monotonic() + 60.0
+        while not cond():
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"{what} did not happen within 60 s ({ctrl.snapshot().message})")
+            time.sleep(0.002)
+
+    try:
+        for k in range(samples):
+            _, goal = ctrl.call(lambda lp: simulated_click(ctrl.world, np.random.default_rng(k)))
+            ctrl.set_goal(*goal)
+            ctrl.set_rcm()
+            ctrl.request("start")
+            wait(lambda: np.any(robot.last_sent), "the robot moving after Start")
+            t0 = time.perf_counter()
+            ctrl.estop()
+            ms.append((time.perf_counter() - t0) * 1e3)
+            if np.any(robot.last_sent):
+                raise RuntimeError("the E-stop returned with a non-zero velocity command")
+            wait(lambda: ctrl.snapshot().phase is Phase.ESTOPPED, "the E-stop state")
+            ctrl.request("reset")
+            wait(lambda: ctrl.snapshot().phase is Phase.IDLE, "the reset")
+    finally:
+        ctrl.close()
+    return {"median_ms": float(np.median(ms)), "max_ms": float(np.max(ms)), "samples": len(ms),
+            "control_cycle_ms": CONTROL_DT * 1e3}

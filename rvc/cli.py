@@ -60,6 +60,12 @@ def _bench(args) -> int:
                  if isinstance(croc, dict) else f"crocoddyl {croc}")
     print(f"optimizer: cold {ours['cold_ms']:.1f} ms, warm {ours['warm_ms']:.1f} ms, MPC re-plan "
           f"{ours['mpc_replan_ms']:.1f} ms ({ours['mpc_replan_ms'] / opt['frame_ms']:.2f} of the 33 ms frame); {croc_text}")
+    from app.controller import estop_latency
+
+    stop = result["estop"] = estop_latency(scenario)
+    print(f"E-stop: API call to zero commanded velocity median {stop['median_ms']:.3f} ms, max {stop['max_ms']:.3f} ms "
+          f"over {stop['samples']} procedures ({stop['median_ms'] / stop['control_cycle_ms']:.3f} of the "
+          f"{stop['control_cycle_ms']:.0f} ms control cycle)")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(result, indent=2))

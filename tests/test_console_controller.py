@@ -65,3 +65,13 @@ def test_controller_three_clicks_estop_and_reset():
         ctrl.close()
     with pytest.raises(RuntimeError, match="not running"):
         ctrl.set_rcm()
+
+
+@pytest.mark.slow
+def test_estop_latency_is_measured_on_a_moving_robot():
+    from app.controller import estop_latency
+
+    r = estop_latency(load_scenario(None), samples=2, detectors=oracles)
+    assert r["samples"] == 2 and 0 < r["median_ms"] <= r["max_ms"] < 1000.0  # the figure is printed by rvc bench
+    with pytest.raises(ValueError, match="samples"):
+        estop_latency(load_scenario(None), samples=0, detectors=oracles)
