@@ -69,7 +69,11 @@ class ProcedureParams:
     broyden_min_confidence: float = 0.5  # Broyden updates only from estimates at least this confident
     tip_lost_s: float = 0.5  # tip unseen this long while servoing -> abort
     time_limit_s: float = 180.0
-    align_limit_s: float = 60.0  # the first alignment has not converged within this -> abort
+    # the first alignment has not converged within this -> abort.  In six campaigns (sessions 6-7) the first
+    # alignments of successful trials took 3.2 s (median), 9.3 s (p90), 20.9 s at most; the one that took
+    # 26 s had dragged the tip over the retina in contact for 25 s (the retina rose toward the goal) and
+    # the insertion that followed cut into the retina, 87 um from the goal
+    align_limit_s: float = 25.0
     # a re-alignment during the lowering has not converged within this -> abort: in the session-4 and -5
     # campaigns re-alignments took 1.5 s (median), 6.6 s (p90); the longer ones servoed XY with the tip held
     # by tissue and ended in artery cuts, double punctures and 150 s timeouts
@@ -258,7 +262,8 @@ def _align(state: NavState, obs: Observation, params: ProcedureParams):
     if state.contact_armed and obs.contact:  # contact while re-aligning during the lowering
         return _contact_found(state, obs, "NCC drop")
     if not state.contact_armed and obs.t - state.started_t > params.align_limit_s:
-        return abort(state, obs.t, f"could not align the tip with the goal within {params.align_limit_s:.0f} s")
+        return abort(state, obs.t, f"could not align the tip with the goal within {params.align_limit_s:.0f} s "
+                                   "(the tip may be held by tissue)")
     if state.contact_armed and obs.t - state.phase_t > params.realign_limit_s:
         return abort(state, obs.t, f"could not re-align within {params.realign_limit_s:.0f} s while lowering "
                                    "(the tip may be held by tissue)")
