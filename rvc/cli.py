@@ -103,7 +103,7 @@ def _bench_perception(frames, threads: int) -> dict:
         t1 = time.perf_counter()
         ncc.update(image, (est.u, est.v))
         t2 = time.perf_counter()
-        retina.shift(image)
+        retina.transform(image)
         t3 = time.perf_counter()
         _, hidden = puncture.step(image_tensor(crop_around(image, (est.u, est.v))), hidden)
         t4 = time.perf_counter()

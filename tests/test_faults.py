@@ -38,8 +38,9 @@ def test_faults_that_must_stop_the_robot_are_detected_and_safe(kind, phase, says
 
 
 @pytest.mark.slow
-def test_a_bumped_microscope_is_ridden_through_by_goal_re_registration():
-    r = run_fault(load_scenario(), "microscope_bump", "align", 101, detectors=oracle_detectors)
+@pytest.mark.parametrize("kind", ["microscope_bump", "magnification_change"])
+def test_a_bumped_or_zoomed_microscope_is_ridden_through_by_goal_re_registration(kind):
+    r = run_fault(load_scenario(), kind, "align", 101, detectors=oracle_detectors)
     assert r["injected"] and r["completed"], r
     assert r["xy_error_um"] < 30.0 and r["unsafe"] == []
     s = summarize_faults([r])

@@ -39,7 +39,7 @@ from rvc.robot.kinematics import SherKinematics
 DONE_TOL_M = 3e-6  # the waypoint is reached when the tip is this close and at rest
 REST_SPEED_M_S = 30e-6
 MIN_MOVE_S = 0.15
-MIN_RETINA_RESPONSE = 0.2  # phase-correlation peak below which the retina's shift is not trusted
+MIN_RETINA_INLIERS = 12  # feature matches agreeing with the retina's motion below which it is not trusted
 
 
 class ProcedureLoop:
@@ -265,17 +265,19 @@ class ProcedureLoop:
         return record
 
     def _track_retina(self, frame, request: str | None) -> None:
-        """Goal re-registration: the retina's image motion since the frame at Start
-        (a weak phase-correlation peak keeps the last good shift)."""
+        """Goal re-registration: where the retina's image motion since the frame at Start has
+        carried the clicked goal, as a shift of it (a transform few features agree with keeps
+        the last good shift)."""
         phase = self.state.phase
         if request == "start" and phase is nav.Phase.READY:
             self._retina, self._goal_shift = RetinaMotion(frame.image), (0.0, 0.0)
         elif phase in (nav.Phase.IDLE, nav.Phase.READY):
             self._retina, self._goal_shift = None, (0.0, 0.0)
-        elif self._retina is not None:
-            shift = self._retina.shift(frame.image)
-            if shift.response >= MIN_RETINA_RESPONSE:
-                self._goal_shift = (shift.dx, shift.dy)
+        elif self._retina is not None and self.state.goal_px is not None:
+            motion = self._retina.transform(frame.image)
+            if motion.inliers >= MIN_RETINA_INLIERS:
+                u, v = motion.apply(self.state.goal_px)
+                self._goal_shift = (u - self.state.goal_px[0], v - self.state.goal_px[1])
 
     def _stop_motion(self) -> None:
         self.plan = None
