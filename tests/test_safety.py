@@ -62,6 +62,9 @@ def test_rcm_error_over_the_limit_is_vetoed(kin):
 def test_camera_watchdog_and_tracking_error(kin):
     mon = SafetyMonitor(kin)
     assert "camera watchdog" in _check(mon, [1e-5, 0, 0, 0, 0], t=5.0, last_frame_t=4.6).stop
+    assert _check(mon, [1e-5, 0, 0, 0, 0], t=5.0, last_frame_t=4.85).stop is None  # 0.15 s: within 0.25 s
+    inserting = kin.tip_pose(Q0).translation  # past contact the puncture cues need every frame
+    assert "while inserting" in _check(mon, [1e-5, 0, 0, 0, 0], t=5.0, last_frame_t=4.85, contact_xyz=inserting).stop
     tip = kin.tip_pose(Q0).translation
     far = Trajectory(t=np.zeros(2), p=tip + np.array([[400e-6, 0, 0], [500e-6, 0, 0]]), R=None, V=None, u=None,
                      p_rcm=None, solve_ms=0.0, iterations=0, success=True, status="")

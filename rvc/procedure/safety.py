@@ -39,6 +39,9 @@ class SafetyLimits:
     rcm_error_m: float = 50e-6
     tracking_error_m: float = 150e-6  # tip to the nearest state of the plan it tracks
     camera_timeout_s: float = 0.25  # about 7 frames at 30 Hz
+    # during the insertion (past contact) the puncture cues need every frame: a double puncture in the fault
+    # campaign came from half the frames dropped while inserting; 0.12 s is the 26 ms latency plus 3 frames
+    insert_camera_timeout_s: float = 0.12
     tip_speed_m_s: float = 1.5e-3  # the fastest phase (alignment) plans 0.5 mm/s
     velocity_fraction: float = 1.0  # of the URDF joint velocity limits
     accel_per_s: float = 20.0  # joint accelerations, in velocity limits per second (0 -> full in 50 ms)
@@ -89,7 +92,7 @@ class SafetyMonitor:
             return self._pass(t, qd)
         pose = self.kin.tip_pose(q)
         p, axis = pose.translation, pose.rotation[:, 2]
-        if (why := self._camera_fault(t, last_frame_t)) is not None:
+        if (why := self._camera_fault(t, last_frame_t, inserting=contact_xyz is not None)) is not None:
             return self._veto(why)
         if rcm_m is not None and (err := rcm_error_m(p, pose.rotation, rcm_m)) > lim.rcm_error_m:
             return self._veto(f"RCM error {err * 1e6:.0f} um over its {lim.rcm_error_m * 1e6:.0f} um limit")
@@ -116,10 +119,11 @@ class SafetyMonitor:
         the reason to raise the alarm, or ``None``."""
         return self._encoder_fault(t, np.asarray(q, float)) or self._camera_fault(t, last_frame_t)
 
-    def _camera_fault(self, t: float, last_frame_t: float | None) -> str | None:
-        lim = self.limits
-        if last_frame_t is not None and t - last_frame_t > lim.camera_timeout_s:
-            return f"camera watchdog: no fresh frame for {t - last_frame_t:.2f} s (limit {lim.camera_timeout_s:.2f} s)"
+    def _camera_fault(self, t: float, last_frame_t: float | None, inserting: bool = False) -> str | None:
+        limit = self.limits.insert_camera_timeout_s if inserting else self.limits.camera_timeout_s
+        if last_frame_t is not None and t - last_frame_t > limit:
+            return (f"camera watchdog: no fresh frame for {t - last_frame_t:.2f} s "
+                    f"(limit {limit:.2f} s{' while inserting' if inserting else ''})")
         return None
 
     def _encoder_fault(self, t: float, q: np.ndarray) -> str | None:
