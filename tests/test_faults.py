@@ -67,3 +67,12 @@ def test_the_hold_is_watched_a_frozen_camera_raises_the_alarm_an_occluded_tip_is
     else:
         assert r["outcome"] == "hold" and r["completed"] and not r["must_detect"], r
     assert r["sim_s"] > 3.0
+
+
+@pytest.mark.slow
+def test_glare_over_the_tip_while_inserting_stops_the_insertion_saying_so():
+    # the shipped networks (the oracle tip sees through glare): with the tip unseen neither puncture cue
+    # can work, and inserting on blind once ended in a double puncture (the session-7 fault campaign)
+    r = run_fault(load_scenario(), "glare", "insert", 104)
+    assert r["injected"] and r["detected"] and r["safe_stop"] and r["unsafe"] == [], r
+    assert "tip lost" in r["message"] and "while inserting" in r["message"]

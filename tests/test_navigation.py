@@ -72,27 +72,64 @@ def test_align_averages_at_rest_then_servos_toward_the_goal():
     assert c.motion == "none" and s.phase is Phase.ALIGN
 
 
-def test_mpc_retargets_every_frame_while_moving():
+def test_mpc_retargets_a_running_move_on_the_median_of_the_last_frames():
     params = dataclasses.replace(P, mpc=True)
-    s, c = nav.step(nav.step(ready((400.0, 240.0)), obs(0.0, request="start"), params)[0],
-                    obs(0.1, motion_done=False), params)
-    assert c.motion == "move"
+    s, _ = nav.step(ready((400.0, 240.0)), obs(0.0, request="start"), params)
+    # one wild estimate among good ones (far right of the goal) does not steer the move
+    s, cmds = run(s, [obs(0.1, motion_done=False), obs(0.133, px=(500.0, 240.0), motion_done=False),
+                      obs(0.167, motion_done=False)], params)
+    assert [c.motion for c in cmds] == ["none", "none", "move"]
+    assert cmds[-1].waypoint[0] > 0  # toward the goal, 80 px to the right of the (median) tip
+    s, c = nav.step(s, obs(0.2, px=(399.5, 240.0), motion_done=False), params)
+    assert c.motion == "none"  # near the goal: the move runs on
 
 
 def test_aligned_lowers_in_eta_steps_and_realigns_on_drift():
     s, c = lowering()
     assert c.waypoint[2] == pytest.approx(1e-3 - P.eta_m)
-    s, cmds = run(s, [obs(0.4 + 0.1 * k, xyz=(0, 0, 0.96e-3)) for k in range(3)])
+    # a drift past alpha but within drift_px (the tracker's own error) does not re-align
+    s, cmds = run(s, [obs(0.4 + 0.1 * k, px=(321.5, 240.0), xyz=(0, 0, 0.96e-3)) for k in range(3)])
+    assert P.alpha_px < 1.5 < P.drift_px
     assert s.phase is Phase.LOWER and cmds[-1].waypoint[2] == pytest.approx(0.92e-3)
     s, cmds = run(s, [obs(0.8 + 0.1 * k, px=(323.0, 240.0), xyz=(0, 0, 0.92e-3)) for k in range(3)])
     assert s.phase is Phase.ALIGN and s.event == "drift" and cmds[-1].motion == "move"
-    assert cmds[-1].waypoint[0] < 0  # back toward the goal
-    s, cmds = run(s, [obs(1.2 + 0.1 * k, xyz=(0, 0, 0.92e-3)) for k in range(3)])
+    np.testing.assert_allclose(cmds[-1].waypoint, [0, 0, 0.92e-3 + P.drift_lift_m])  # lift off first
+    up = (0, 0, 0.92e-3 + P.drift_lift_m)
+    s, c = nav.step(s, obs(1.1, px=(323.0, 240.0), xyz=up, contact=True, motion_done=False), P)
+    assert s.phase is Phase.ALIGN and c.motion == "none"  # lifting: the NCC's drop there is the lift-off
+    s, cmds = run(s, [obs(1.2 + 0.1 * k, px=(323.0, 240.0), xyz=up) for k in range(3)])
+    assert s.phase is Phase.ALIGN and cmds[-1].motion == "move" and cmds[-1].waypoint[0] < 0  # back toward the goal
+    s, cmds = run(s, [obs(1.5 + 0.1 * k, xyz=up) for k in range(3)])
     assert s.phase is Phase.LOWER and s.event == "realigned" and not cmds[-1].start_contact
-    s, _ = run(s, [obs(1.5 + 0.1 * k, px=(323.0, 240.0), xyz=(0, 0, 0.92e-3)) for k in range(3)])
-    assert s.phase is Phase.ALIGN and s.event == "drift"
-    s, c = nav.step(s, obs(1.9, contact=True, motion_done=False), P)  # the NCC fires while re-aligning
+    # drifting again well below the first drift: a drift; re-align, and the NCC may fire while re-aligning
+    low = (0, 0, 0.92e-3 - P.redrift_depth_m - 1e-5)
+    s, _ = run(s, [obs(1.8 + 0.1 * k, px=(323.0, 240.0), xyz=low) for k in range(3)])
+    assert s.phase is Phase.ALIGN and s.event == "drift" and s.lifting
+    s, _ = nav.step(s, obs(2.1, px=(323.0, 240.0), xyz=low), P)
+    s, c = nav.step(s, obs(2.2, contact=True, motion_done=False), P)
     assert s.phase is Phase.CONTACT and s.message == "contact (NCC drop)" and c.motion == "stop"
+
+
+def test_a_second_drift_at_the_depth_of_the_first_is_contact():
+    s, _ = lowering()
+    s, _ = run(s, [obs(0.4 + 0.1 * k, px=(323.0, 240.0), xyz=(0, 0, 0.96e-3)) for k in range(3)])
+    assert s.phase is Phase.ALIGN and s.event == "drift"
+    up = (0, 0, 0.96e-3 + P.drift_lift_m)
+    s, _ = run(s, [obs(0.7 + 0.1 * k, xyz=up) for k in range(3)])  # lifted, settled on the goal
+    assert s.phase is Phase.LOWER and s.event == "realigned"
+    s, c = run(s, [obs(1.1 + 0.1 * k, px=(323.0, 240.0), xyz=(0, 0, 0.95e-3)) for k in range(3)])
+    assert s.phase is Phase.CONTACT and c[-1].motion == "stop" and "deflected again" in s.message
+    np.testing.assert_allclose(s.contact_xyz, [0, 0, 0.95e-3])
+
+
+def test_a_backward_drift_is_realigned_in_place_and_never_taken_for_contact():
+    s, _ = lowering()
+    for k, t in enumerate((0.4, 0.8)):  # twice at the same depth, behind the tip (the needle points to +u)
+        s, cmds = run(s, [obs(t + 0.1 * j, px=(317.0, 240.0), xyz=(0, 0, 0.96e-3)) for j in range(3)])
+        assert s.phase is Phase.ALIGN and s.event == "drift" and not s.lifting and s.drift_z is None
+        assert cmds[-1].motion == "move" and cmds[-1].waypoint[2] == pytest.approx(0.96e-3)  # XY only
+        s, _ = run(s, [obs(t + 0.3 + 0.02 * j, xyz=(0, 0, 0.96e-3)) for j in range(3)])
+        assert s.phase is Phase.LOWER
 
 
 def test_contact_stops_then_inserts_along_the_needle_axis():
@@ -133,6 +170,25 @@ def test_the_tip_vanishing_into_the_vein_stops_the_insertion_saying_so():
     assert s.phase is Phase.PUNCTURE and c.motion == "stop" and s.message == "puncture (tip vanished into the vein)"
     s, c = nav.step(s, obs(0.85), P)
     assert s.phase is Phase.HOLD and c.motion == "stop"
+
+
+def test_an_unseen_tip_pauses_the_insertion_resumes_it_and_then_stops_it():
+    s, _ = lowering()
+    s, c = run(s, [obs(0.5, contact=True, xyz=(0, 0, 0.98e-3)), obs(0.7, xyz=(0, 0, 0.98e-3))])
+    assert s.phase is Phase.INSERT
+    end = c[-1].waypoint
+    s, c = nav.step(s, obs(0.8, px=None, motion_done=False), P)  # glare over the tip
+    assert s.phase is Phase.INSERT and c.motion == "stop" and "paused" in s.message
+    s, c = nav.step(s, obs(0.9, conf=0.01), P)  # still unseen, at rest: no cap abort, no motion
+    assert s.phase is Phase.INSERT and c.motion == "none"
+    s, c = nav.step(s, obs(1.0, xyz=(0, 0, 0.97e-3), motion_done=True), P)  # seen again: on to the same end
+    assert s.phase is Phase.INSERT and c.motion == "move" and c.speed_m_s == P.insert_speed_m_s
+    np.testing.assert_allclose(c.waypoint, end)
+    s, c = nav.step(s, obs(1.1, px=None, motion_done=False), P)
+    assert c.motion == "stop"
+    s, c = nav.step(s, obs(1.1 + P.tip_lost_s + 0.05, px=None, xyz=(0, 0, 0.97e-3)), P)
+    assert s.phase is Phase.ABORTED and c.motion == "stop"
+    assert "tip lost" in s.message and "while inserting" in s.message and "past contact" in s.message
 
 
 def test_tip_slide_ends_the_lowering_saying_which_cue_fired():

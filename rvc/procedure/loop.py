@@ -38,6 +38,7 @@ from rvc.robot.kinematics import SherKinematics
 
 DONE_TOL_M = 3e-6  # the waypoint is reached when the tip is this close and at rest
 REST_SPEED_M_S = 30e-6
+REST_WINDOW_S = 0.1  # rest and position judged over this much of the encoder history
 MIN_MOVE_S = 0.15
 MIN_RETINA_INLIERS = 12  # feature matches agreeing with the retina's motion below which it is not trusted
 
@@ -135,15 +136,24 @@ class ProcedureLoop:
                 return a.q + w * (b.q - a.q)
         return hist[-1].q.copy()
 
-    def _speed(self) -> float:
-        """Tip speed over the last ~20 ms of encoder readings."""
-        hist = self._history
-        now = hist[-1]
-        old = next((s for s in reversed(hist) if now.t - s.t >= 0.02), hist[0])
-        if now.t <= old.t:
-            return 0.0
-        p1, p0 = self.kin.tip_pose(now.q).translation, self.kin.tip_pose(old.q).translation
-        return float(np.linalg.norm(p1 - p0) / (now.t - old.t))
+    def _at_rest(self) -> tuple[np.ndarray, float]:
+        """Mean tip position and its least-squares speed over the last ``REST_WINDOW_S`` of encoder
+        readings.  At rest the PID dithers by an encoder count (1 um, ~0.5 um of tip per roll count):
+        differencing two readings 20 ms apart read that as 50 um/s, and no-MPC alignments sat
+        still for seconds waiting for a rest they had reached (out/trials_s20: 7-17 s per trial)."""
+        hist, now = self._history, self._history[-1].t
+        recent = []
+        for s in reversed(hist):
+            if now - s.t > REST_WINDOW_S:
+                break
+            recent.append(s)
+        P = np.array([self.kin.tip_pose(s.q).translation for s in recent])
+        if len(recent) < 3:
+            return P[0], 0.0
+        t = np.array([s.t for s in recent])
+        dt = t - t.mean()
+        v = dt @ (P - P.mean(axis=0)) / float(dt @ dt)
+        return P.mean(axis=0), float(np.linalg.norm(v))
 
     def control_tick(self) -> np.ndarray:
         """Encoders in, tracker joint velocities out (zero without a plan or after an E-stop)."""
@@ -155,9 +165,12 @@ class ProcedureLoop:
             if np.any(self._qd_sent):
                 self.robot.stop()
             self._qd_sent = qd
-            if not self._estopped and self.state.phase is nav.Phase.HOLD and (
+            # at rest with the needle in the eye (the hold, or a procedure waiting on frames between
+            # moves): a camera or the encoders failing still stops the procedure, saying so
+            phase = self.state.phase
+            if not self._estopped and (phase is nav.Phase.HOLD or phase in nav.ACTIVE) and (
                     why := self.safety.watch(js.t, js.q, self._last_frame_t)) is not None:
-                self._safety_stop(js.t, f"{why} during the hold")
+                self._safety_stop(js.t, f"{why} during the hold" if phase is nav.Phase.HOLD else f"{why} (at rest)")
             return qd
         qd, _ = self.tracker.joint_velocities(js.q, plan)
         st = self.state
@@ -177,12 +190,11 @@ class ProcedureLoop:
                 self.state, _ = nav.abort(self.state, t, why)
                 self.events.append((t, "aborted", why))
 
-    def _motion_done(self, q: np.ndarray) -> bool:
-        if self._speed() > REST_SPEED_M_S:
+    def _motion_done(self) -> bool:
+        position, speed = self._at_rest()
+        if speed > REST_SPEED_M_S:
             return False
-        if self.plan is None:
-            return True
-        return bool(np.linalg.norm(self.kin.tip_pose(q).translation - self.plan.p[-1]) < DONE_TOL_M)
+        return self.plan is None or bool(np.linalg.norm(position - self.plan.p[-1]) < DONE_TOL_M)
 
     def _plan_to(self, waypoint: np.ndarray | None, duration_s: float, t_now: float) -> None:
         """Plan from the measured state to ``waypoint`` (paper eq. opt_ctrl); ``None`` re-plans
@@ -250,7 +262,7 @@ class ProcedureLoop:
             slide_contact=bool(self._slide is not None and self._slide.fired),
             puncture=bool(self._puncture is not None and self._puncture.punctured),
             retreat_puncture=bool(self._retreat is not None and self._retreat.fired),
-            motion_done=self._motion_done(js.q), request=request, goal_shift_px=self._goal_shift)
+            motion_done=self._motion_done(), request=request, goal_shift_px=self._goal_shift)
         self.state, cmd = nav.step(self.state, obs, p)
         self._solve_ms = None
         try:

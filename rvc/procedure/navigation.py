@@ -38,6 +38,7 @@ class Phase(str, Enum):
 
 ACTIVE = (Phase.ALIGN, Phase.LOWER, Phase.CONTACT, Phase.INSERT, Phase.PUNCTURE, Phase.RETRACT)
 REQUESTS = ("start", "stop", "estop", "retract", "reset")
+RETARGET_FRAMES = 3
 
 
 @dataclass(frozen=True)
@@ -45,6 +46,21 @@ class ProcedureParams:
     """Every parameter of the paper's Table II, and the speeds and limits around them."""
 
     alpha_px: float = 1.0  # goal error tolerance
+    # re-align while lowering when the tip has drifted this far from the goal (the paper: alpha).  In three
+    # campaigns (out/trials_s13, s16, s20) the true drift was ~6 px per mm of Z (0.7 px over a trial's
+    # 0.12 mm of free lowering, medians) while the tracker erred by ~1.5 px, correlated frame to frame (a
+    # median of 15 frames no better than of 5); of 139 re-alignments at 1 px, 64 dragged a tip that was
+    # already pressing on the tissue, and the rest mostly chased the tracker's error
+    drift_px: float = 2.0
+    # ... and, when the drift points forward along the needle, lift this far up Z before re-aligning: such a
+    # drift is as often the pressed tip sliding forward (the tip's bend at those drifts: 21 um median, 55 um
+    # p90, same campaigns) as a drift, and servoing XY on the tissue drags and cuts it.  A second forward
+    # drift less than redrift_depth_m below the first (free-space drift needs ~0.3 mm of lowering to grow by
+    # drift_px) is the tissue again: contact.  At the drifts of out/trials_s23 and s25 the tip's offset
+    # along the needle was +1.35 px (median) when it touched the tissue and -1.7 px when it was free; the
+    # rule without the direction took five free-space drifts for contacts
+    drift_lift_m: float = 80e-6
+    redrift_depth_m: float = 40e-6
     beta: float = 0.5  # Broyden step size
     eta_m: float = 40e-6  # lowering step along robot Z
     n_traj: int = 64  # trajectory waypoints
@@ -87,6 +103,8 @@ class ProcedureParams:
             value = getattr(self, name)
             if not np.isfinite(value) or value <= 0:
                 raise ValueError(f"procedure parameter {name} must be finite and > 0, got {value!r}")
+        if self.drift_px < self.alpha_px:
+            raise ValueError(f"drift_px ({self.drift_px}) must be at least alpha_px ({self.alpha_px})")
         if not 0 < self.gamma < 1 or not 0 < self.beta <= 1:
             raise ValueError(f"need 0 < gamma < 1 and 0 < beta <= 1, got gamma={self.gamma}, beta={self.beta}")
         if int(self.settle_frames) != self.settle_frames or int(self.n_traj) != self.n_traj:
@@ -132,6 +150,7 @@ class NavState:
     rcm_m: np.ndarray | None = None
     servo: BroydenJacobian = field(default_factory=BroydenJacobian.initial)
     recent_px: tuple[tuple[float, float], ...] = ()  # tip estimates since the last XY move
+    moving_px: tuple[tuple[float, float], ...] = ()  # the latest estimates while a servo move runs (MPC)
     waypoint: np.ndarray | None = None
     started_t: float | None = None
     phase_t: float = 0.0
@@ -139,6 +158,8 @@ class NavState:
     contact_xyz: np.ndarray | None = None
     tip_seen_t: float | None = None
     contact_armed: bool = False
+    drift_z: float | None = None  # kinematic tip height where the last drift during the lowering was seen
+    lifting: bool = False  # lifting off before a re-alignment
     message: str = ""
     event: str | None = None  # what happened on the last step, for logs and notifications
 
@@ -193,8 +214,15 @@ def _tip_px(obs: Observation, params: ProcedureParams) -> np.ndarray | None:
     return np.array([obs.tip.u, obs.tip.v])
 
 
+def _needle_heading_px(state: NavState, obs: Observation) -> np.ndarray:
+    """Unit image direction in which the needle points (its axis through the Jacobian)."""
+    forward = state.servo.J @ obs.tip_axis[:2]
+    return forward / max(float(np.linalg.norm(forward)), 1e-12)
+
+
 def _move(state: NavState, waypoint: np.ndarray, speed: float, **flags) -> tuple[NavState, Command]:
-    return dataclasses.replace(state, waypoint=waypoint, recent_px=()), Command("move", waypoint, speed, **flags)
+    return (dataclasses.replace(state, waypoint=waypoint, recent_px=(), moving_px=()),
+            Command("move", waypoint, speed, **flags))
 
 
 def step(state: NavState, obs: Observation, params: ProcedureParams) -> tuple[NavState, Command]:
@@ -217,7 +245,8 @@ def step(state: NavState, obs: Observation, params: ProcedureParams) -> tuple[Na
             why = "a procedure is already running" if state.phase in ACTIVE else "set the goal and the RCM point first"
             return dataclasses.replace(state, message=f"start refused: {why}"), Command()
         state = _enter(state, Phase.ALIGN, obs.t, "start", started_t=obs.t, tip_seen_t=obs.t, message="",
-                       servo=restart_reference(state.servo), recent_px=(), contact_armed=False)
+                       servo=restart_reference(state.servo), recent_px=(), contact_armed=False,
+                       drift_z=None, lifting=False)
     if req == "retract":
         if state.phase not in (Phase.HOLD, Phase.ABORTED):
             return dataclasses.replace(state, message="retract is for after a hold or an abort"), Command()
@@ -259,14 +288,18 @@ def _contact_found(state: NavState, obs: Observation, cue: str) -> tuple[NavStat
 
 
 def _align(state: NavState, obs: Observation, params: ProcedureParams):
-    if state.contact_armed and obs.contact:  # contact while re-aligning during the lowering
-        return _contact_found(state, obs, "NCC drop")
     if not state.contact_armed and obs.t - state.started_t > params.align_limit_s:
         return abort(state, obs.t, f"could not align the tip with the goal within {params.align_limit_s:.0f} s "
                                    "(the tip may be held by tissue)")
     if state.contact_armed and obs.t - state.phase_t > params.realign_limit_s:
         return abort(state, obs.t, f"could not re-align within {params.realign_limit_s:.0f} s while lowering "
                                    "(the tip may be held by tissue)")
+    if state.lifting:  # off the tissue before servoing (a lift-off is not a contact)
+        if not obs.motion_done:
+            return state, Command()
+        state = dataclasses.replace(state, lifting=False, recent_px=())
+    elif state.contact_armed and obs.contact:  # contact while re-aligning during the lowering
+        return _contact_found(state, obs, "NCC drop")
     px, stop = _servoing_tip(state, obs, params)
     if stop:
         return stop
@@ -275,8 +308,15 @@ def _align(state: NavState, obs: Observation, params: ProcedureParams):
         servo = observe(servo, obs.tip_xyz, px, params.servo)
     state = dataclasses.replace(state, tip_seen_t=obs.t, message="", servo=servo)
     goal = current_goal(state, obs)
-    if params.mpc and not obs.motion_done and np.linalg.norm(goal - px) > 3 * params.alpha_px:
-        return _servo_move(state, obs, px, params)
+    if params.mpc and not obs.motion_done:
+        # re-target a running move on the median of the last RETARGET_FRAMES estimates: on single
+        # frames (the tracker scatters by 2-4 px at 0.3-0.5 confidence) MPC alignments re-targeted
+        # 7-22 times a second and some oscillated about the goal until the limit (out/trials_s21)
+        moving = (state.moving_px + ((float(px[0]), float(px[1])),))[-RETARGET_FRAMES:]
+        state = dataclasses.replace(state, moving_px=moving)
+        if len(moving) == RETARGET_FRAMES and np.linalg.norm(goal - np.median(moving, axis=0)) > 3 * params.alpha_px:
+            return _servo_move(state, obs, np.median(moving, axis=0), params)
+        return state, Command()
     state, median = _settled_px(state, obs, px, params)
     if median is None:
         return state, Command()
@@ -297,7 +337,8 @@ def _servo_move(state: NavState, obs: Observation, tip_px: np.ndarray, params: P
 
 
 def _lower(state: NavState, obs: Observation, params: ProcedureParams):
-    """eta steps along robot Z (paper eq. needle_lowering); back to ALIGN when the drift exceeds alpha.
+    """eta steps along robot Z (paper eq. needle_lowering); lift off and back to ALIGN when the drift
+    exceeds ``drift_px``; contact when it does so again at the same depth.
 
     Without MPC each step starts from rest after the drift was judged on
     ``settle_frames`` frames; with MPC the next step is queued before the last
@@ -320,9 +361,17 @@ def _lower(state: NavState, obs: Observation, params: ProcedureParams):
         state, median = _settled_px(state, obs, px, params)
     if median is None:
         return state, Command()
-    if np.linalg.norm(current_goal(state, obs) - median) > params.alpha_px:
-        state = _enter(state, Phase.ALIGN, obs.t, "drift", servo=restart_reference(state.servo))
-        return _servo_move(state, obs, median, params)
+    off = median - current_goal(state, obs)
+    if np.linalg.norm(off) > params.drift_px:
+        if float(off @ _needle_heading_px(state, obs)) < 0:  # backward: not the pressed tip's slide
+            state = _enter(state, Phase.ALIGN, obs.t, "drift", servo=restart_reference(state.servo))
+            return _servo_move(state, obs, median, params)
+        z = float(obs.tip_xyz[2])
+        if state.drift_z is not None and z > state.drift_z - params.redrift_depth_m:
+            return _contact_found(state, obs, "the tip deflected again where it drifted before")
+        state = _enter(state, Phase.ALIGN, obs.t, "drift", servo=restart_reference(state.servo), drift_z=z,
+                       lifting=True)
+        return _move(state, obs.tip_xyz + np.array([0, 0, params.drift_lift_m]), params.lower_speed_m_s)
     if not params.mpc:
         return _move(state, obs.tip_xyz - np.array([0, 0, params.eta_m]), params.lower_speed_m_s)
     if state.waypoint is not None and obs.tip_xyz[2] - state.waypoint[2] > params.eta_m / 2:
@@ -335,14 +384,34 @@ def _lower(state: NavState, obs: Observation, params: ProcedureParams):
 def _contact(state: NavState, obs: Observation, params: ProcedureParams):
     if obs.t - state.phase_t < params.contact_settle_s:
         return state, Command()
-    wp = state.contact_xyz + params.max_insertion_m * obs.tip_axis
-    return _move(_enter(state, Phase.INSERT, obs.t, "insert", message=""), wp, params.insert_speed_m_s, start_puncture=True)
+    return _move(_enter(state, Phase.INSERT, obs.t, "insert", message="", tip_seen_t=obs.t),
+                 _insertion_end(state, obs, params), params.insert_speed_m_s, start_puncture=True)
+
+
+def _insertion_end(state: NavState, obs: Observation, params: ProcedureParams) -> np.ndarray:
+    """The insertion's waypoint: ``max_insertion_m`` past contact along the needle axis."""
+    return state.contact_xyz + params.max_insertion_m * obs.tip_axis
 
 
 def _insert(state: NavState, obs: Observation, params: ProcedureParams):
+    """Along the needle axis until a puncture cue fires.  Both cues watch the tip: while it is
+    unseen (glare, debris, blood over it) the insertion pauses where it is, resumes when the tip
+    is seen again, and stops for good after ``tip_lost_s`` (in the campaigns' insertions the
+    confidence never fell below the gate: an unseen tip there is a fault, not the puncture)."""
     if obs.puncture or obs.retreat_puncture:
         cue = "puncture network" if obs.puncture else "tip vanished into the vein"
         return _enter(state, Phase.PUNCTURE, obs.t, "puncture", waypoint=None, message=f"puncture ({cue})"), Command("stop")
+    if _tip_px(obs, params) is None:
+        if obs.t - state.tip_seen_t > params.tip_lost_s:
+            past = float((obs.tip_xyz - state.contact_xyz) @ obs.tip_axis) * 1e6
+            return abort(state, obs.t, f"needle tip lost for more than {params.tip_lost_s:.1f} s while inserting "
+                                        f"(stopped {past:.0f} um past contact)")
+        if state.waypoint is None:
+            return state, Command()
+        return dataclasses.replace(state, waypoint=None, message="tip not seen: insertion paused"), Command("stop")
+    state = dataclasses.replace(state, tip_seen_t=obs.t)
+    if state.waypoint is None:  # the tip is back: resume
+        return _move(dataclasses.replace(state, message=""), _insertion_end(state, obs, params), params.insert_speed_m_s)
     if obs.motion_done and obs.t - state.phase_t > 0.5:
         return abort(state, obs.t, f"insertion cap of {params.max_insertion_m * 1e6:.0f} um reached "
                                     "without a detected puncture")

@@ -114,8 +114,8 @@ class SafetyMonitor:
         return self._pass(t, out, not np.allclose(out, qd, rtol=1e-9, atol=0.0))
 
     def watch(self, t: float, q: np.ndarray, last_frame_t: float | None) -> str | None:
-        """The checks that still matter while the robot holds still with the needle in the eye
-        (the hold for injection): encoders that stop coming or jump, and a camera that stops;
+        """The checks that still matter while the robot holds still during a procedure (the hold for
+        injection, or between moves): encoders that stop coming or jump, and a camera that stops;
         the reason to raise the alarm, or ``None``."""
         return self._encoder_fault(t, np.asarray(q, float)) or self._camera_fault(t, last_frame_t)
 
