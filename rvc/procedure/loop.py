@@ -67,6 +67,7 @@ class ProcedureLoop:
         self._requests: deque[str] = deque()
         self._estopped = False
         self._history: deque = deque(maxlen=400)  # encoder readings for interpolation at frame times
+        self._tip_history: deque = deque(maxlen=400)  # (t, kinematic tip position) of each reading, for _at_rest
         self._last_frame_t: float | None = None
         self.last_frame = None  # the newest processed camera frame (recordings)
         self._qd_sent = np.zeros(5)
@@ -121,6 +122,7 @@ class ProcedureLoop:
         js = self.robot.read_state()
         if not self._history or js.t > self._history[-1].t:
             self._history.append(js)
+            self._tip_history.append((js.t, self.kin.tip_pose(js.q).translation))
         return js
 
     def _q_at(self, t: float) -> np.ndarray:
@@ -141,16 +143,16 @@ class ProcedureLoop:
         readings.  At rest the PID dithers by an encoder count (1 um, ~0.5 um of tip per roll count):
         differencing two readings 20 ms apart read that as 50 um/s, and no-MPC alignments sat
         still for seconds waiting for a rest they had reached (out/trials_s20: 7-17 s per trial)."""
-        hist, now = self._history, self._history[-1].t
+        now = self._tip_history[-1][0]
         recent = []
-        for s in reversed(hist):
-            if now - s.t > REST_WINDOW_S:
+        for t, p in reversed(self._tip_history):
+            if now - t > REST_WINDOW_S:
                 break
-            recent.append(s)
-        P = np.array([self.kin.tip_pose(s.q).translation for s in recent])
+            recent.append((t, p))
+        P = np.array([p for _, p in recent])
         if len(recent) < 3:
             return P[0], 0.0
-        t = np.array([s.t for s in recent])
+        t = np.array([t for t, _ in recent])
         dt = t - t.mean()
         v = dt @ (P - P.mean(axis=0)) / float(dt @ dt)
         return P.mean(axis=0), float(np.linalg.norm(v))

@@ -314,8 +314,10 @@ def _align(state: NavState, obs: Observation, params: ProcedureParams):
         # 7-22 times a second and some oscillated about the goal until the limit (out/trials_s21)
         moving = (state.moving_px + ((float(px[0]), float(px[1])),))[-RETARGET_FRAMES:]
         state = dataclasses.replace(state, moving_px=moving)
-        if len(moving) == RETARGET_FRAMES and np.linalg.norm(goal - np.median(moving, axis=0)) > 3 * params.alpha_px:
-            return _servo_move(state, obs, np.median(moving, axis=0), params)
+        if len(moving) == RETARGET_FRAMES:
+            median = np.median(moving, axis=0)
+            if np.linalg.norm(goal - median) > 3 * params.alpha_px:
+                return _servo_move(state, obs, median, params)
         return state, Command()
     state, median = _settled_px(state, obs, px, params)
     if median is None:
