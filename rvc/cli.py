@@ -169,9 +169,12 @@ def _puncture_dataset(args) -> int:
     n = args.n or (220 if args.split == "train" else 50)
     seeds = TRAIN_SEEDS if args.split == "train" else HELDOUT_SEEDS
     start = PUNCTURE_SEED_OFFSET if args.start is None else args.start
-    write_puncture_set(load_scenario(), Path(args.out), n, seeds, start,
+    lo, hi = args.speeds
+    if not 0 < lo <= hi <= 2.0:
+        raise ValueError(f"--speeds must be 0 < LO <= HI <= 2 mm/s, got {lo} {hi}")
+    write_puncture_set(load_scenario(), Path(args.out), n, seeds, start, speed_range=(lo * 1e-3, hi * 1e-3),
                        progress=_progress(f"render {args.split} puncture events"))
-    print(f"puncture set ({args.split}, {n} events, seeds {seeds.start + start}..) in {args.out}")
+    print(f"puncture set ({args.split}, {n} events at {lo:g}-{hi:g} mm/s, seeds {seeds.start + start}..) in {args.out}")
     return 0
 
 
@@ -460,6 +463,8 @@ def build_parser() -> argparse.ArgumentParser:
                    f"puncture: default {PUNCTURE_SEED_OFFSET}; puncture writers on disjoint offsets can share --out)")
     d.add_argument("--vein-share", type=float, default=0.0, help="tip: share of images with the tip where a "
                    "procedure puts it, near a vein running along the needle (the rest anywhere in the field)")
+    d.add_argument("--speeds", type=float, nargs=2, default=(0.05, 0.3), metavar=("LO", "HI"),
+                   help="puncture: insertion speeds drawn from this range, mm/s (default 0.05 0.3)")
     d.add_argument("--out", required=True)
     d.set_defaults(func=_dataset)
 

@@ -189,3 +189,11 @@ def test_encoder_gradients_through_the_last_steps_only_keep_the_logits():
         assert torch.allclose(logits, net(clips), atol=1e-5) and recon.shape == (1, 1, 3, CROP, CROP)
     logits.sum().backward()
     assert clips.grad[0, :2].abs().sum() == 0 and clips.grad[0, 2].abs().sum() > 0
+
+
+def test_dataset_command_refuses_a_bad_speed_range_before_rendering(tmp_path, capsys):
+    from rvc.cli import main
+
+    assert main(["dataset", "puncture", "--speeds", "0.3", "0.05", "--out", str(tmp_path / "p")]) == 2
+    assert "--speeds must be 0 < LO <= HI <= 2 mm/s" in capsys.readouterr().err
+    assert not (tmp_path / "p").exists()
