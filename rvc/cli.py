@@ -322,7 +322,7 @@ def _eval_puncture(args) -> dict:
         from rvc.perception.puncture_eval import evaluate_puncture_set
 
         result = {"kind": "puncture", "set": args.set, "crop_centre": "true tip pixel",
-                  "speeds": "each event's own (0.05-0.3 mm/s)", **evaluate_puncture_set(detector, Path(args.set))}
+                  **evaluate_puncture_set(detector, Path(args.set))}
         z = result["dz_implied_um"] or {"mean": float("nan"), "max": float("nan")}
         d = result["delay_s"] or {"median": float("nan")}
         print(f"puncture ({args.set}): {result['detected']}/{result['n']} detected, {result['early']} early, "

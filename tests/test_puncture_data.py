@@ -111,7 +111,9 @@ def test_scoring_on_a_rendered_set_counts_every_event(weights, tmp_path):
     r = evaluate_puncture_set(PunctureDetector(weights, threshold=1e-6, consecutive=1), tmp_path)  # fires at once
     assert r["n"] == 1 and r["early"] == 1 and r["detected"] == 0
     r = evaluate_puncture_set(PunctureDetector(weights, threshold=1 - 1e-9), tmp_path)  # never fires
-    assert r["missed"] == 1
+    assert r["missed"] == 1 and r["speeds"] == "each event's own (0.100-0.100 mm/s)"
+    sweep = {(row["threshold"], row["consecutive"]): row for row in r["sweep"]}
+    assert len(sweep) == 8 and all(row["detected"] + row["early"] + row["missed"] == 1 for row in sweep.values())
     with pytest.raises(ValueError, match="no event_"):
         evaluate_puncture_set(PunctureDetector(weights), tmp_path / "empty")
 

@@ -90,41 +90,59 @@ def evaluate_puncture(detector: PunctureDetector, sequences) -> dict:
         "threshold": detector.threshold, "consecutive": detector.consecutive,
         "subtle_release_ge_0.15s": _summary([r for r in rows if r["release_s"] >= 0.15]),
         "pop_release_lt_0.15s": _summary([r for r in rows if r["release_s"] < 0.15]),
-        "sweep": [{"threshold": th, "consecutive": c, **{k: v for k, v in _summary(out).items()
-                                                         if k in ("detected", "early", "missed", "delay_s", "dz_implied_um")}}
-                  for (th, c), out in sweep_rows.items()],
+        "sweep": _sweep(sweep_rows),
         "events": rows,
     }
+
+
+def _sweep(sweep_rows: dict) -> list[dict]:
+    return [{"threshold": th, "consecutive": c, **{k: v for k, v in _summary(out).items()
+                                                   if k in ("detected", "early", "missed", "delay_s", "dz_implied_um")}}
+            for (th, c), out in sweep_rows.items()]
+
+
+def _set_score(t: np.ndarray, pt: float, k: int | None, speed: float, dz: float, release: float) -> dict:
+    """Outcome of a detection on frame ``k`` (None: never) of a rendered event (true puncture at ``pt``)."""
+    if k is None:
+        return {"outcome": "missed", "release_s": release}
+    if t[k] < pt:
+        return {"outcome": "early", "release_s": release}
+    delay = float(t[k] - pt)
+    return {"outcome": "detected", "release_s": release, "delay_s": delay, "speed_mm_s": speed * 1e3,
+            "dz_implied_um": delay * speed * dz * 1e6, "dz_robot_um": None, "dz_tip_um": None}
 
 
 def evaluate_puncture_set(detector: PunctureDetector, folder) -> dict:
     """Score on a rendered held-out set (``rvc dataset puncture --split heldout``: 224 px crops on the
     true tip, each event at its own insertion speed): the detector runs from the insertion's first
-    frame, each crop placed at the centre of a blank frame so it takes that crop back."""
-    rows = []
+    frame to the event's end, each crop placed at the centre of a blank frame so it takes that crop
+    back; threshold / consecutive steps are swept over the recorded probabilities."""
+    rows, speeds, sweep_rows = [], [], {(th, c): [] for th in SWEEP_THRESHOLDS for c in SWEEP_CONSECUTIVE}
     for f in sorted(Path(folder).glob("event_*.npz")):
         with np.load(f) as d:
             crops, t, pt = d["crops"], d["t"], float(d["puncture_time"])
             first, speed, dz = int(d["insert_index"]), float(d["speed"]), abs(float(d["direction"][2]))
             release = float(d["release_s"])
+        speeds.append(speed * 1e3)
         detector.reset()
         frame = np.zeros((480, 640, 3), np.uint8)
-        hit = None
+        hit, stepped, probs = None, [], []
         for k in range(first, len(t)):
             frame[128:352, 208:432] = crops[k]
-            if detector.update(Frame(frame, float(t[k])), (320.0, 240.0)).punctured:
+            r = detector.update(Frame(frame, float(t[k])), (320.0, 240.0))
+            if r.stepped:
+                stepped.append(k)
+                probs.append(r.probability)
+            if r.punctured and hit is None:
                 hit = k
-                break
-        if hit is None:
-            rows.append({"outcome": "missed", "release_s": release})
-        elif t[hit] < pt:
-            rows.append({"outcome": "early", "release_s": release})
-        else:
-            delay = float(t[hit] - pt)
-            rows.append({"outcome": "detected", "release_s": release, "delay_s": delay, "speed_mm_s": speed * 1e3,
-                         "dz_implied_um": delay * speed * dz * 1e6, "dz_robot_um": None, "dz_tip_um": None})
+        rows.append(_set_score(t, pt, hit, speed, dz, release))
+        for (th, c), out in sweep_rows.items():
+            j = first_trigger(np.array(probs), th, c)
+            out.append(_set_score(t, pt, None if j is None else stepped[j], speed, dz, release))
     if not rows:
         raise ValueError(f"{folder}: no event_*.npz puncture events (render them with `rvc dataset puncture`)")
-    return {**_summary(rows), "threshold": detector.threshold, "consecutive": detector.consecutive,
+    return {**_summary(rows), "speeds": f"each event's own ({min(speeds):.3f}-{max(speeds):.3f} mm/s)",
+            "threshold": detector.threshold, "consecutive": detector.consecutive,
             "subtle_release_ge_0.15s": _summary([r for r in rows if r["release_s"] >= 0.15]),
-            "pop_release_lt_0.15s": _summary([r for r in rows if r["release_s"] < 0.15]), "events": rows}
+            "pop_release_lt_0.15s": _summary([r for r in rows if r["release_s"] < 0.15]),
+            "sweep": _sweep(sweep_rows), "events": rows}
