@@ -132,7 +132,8 @@ def _progress(label: str):
     return show
 
 
-def _tip_set(folder: Path, split: str, n: int, start: int = 0, vein_share: float = 0.0) -> Path:
+def _tip_set(folder: Path, split: str, n: int, start: int = 0, vein_share: float = 0.0,
+             junction_share: float = 0.0) -> Path:
     """The rendered tip set at ``folder``, rendered first if it is not there."""
     from rvc.sim.datasets import HELDOUT_SEEDS, TRAIN_SEEDS, write_tip_set
 
@@ -140,22 +141,24 @@ def _tip_set(folder: Path, split: str, n: int, start: int = 0, vein_share: float
         return folder
     seeds = TRAIN_SEEDS if split == "train" else HELDOUT_SEEDS
     return write_tip_set(load_scenario(), folder, n, seeds, start, progress=_progress(f"render {split} tips"),
-                         vein_share=vein_share)
+                         vein_share=vein_share, junction_share=junction_share)
 
 
-def _vein_share(args) -> float:
-    """``--vein-share``, checked before anything is rendered."""
-    if not 0.0 <= args.vein_share <= 1.0:
-        raise ValueError(f"--vein-share must be in [0, 1], got {args.vein_share}")
-    return args.vein_share
+def _site_shares(args) -> dict:
+    """``--vein-share`` and ``--junction-share``, checked before anything is rendered."""
+    for name in ("vein_share", "junction_share"):
+        if not 0.0 <= getattr(args, name) <= 1.0:
+            raise ValueError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
+    return {"vein_share": args.vein_share, "junction_share": args.junction_share}
 
 
 def _dataset(args) -> int:
     if args.kind == "puncture":
         return _puncture_dataset(args)
     n = args.n or 1500
-    _tip_set(Path(args.out), args.split, n, args.start or 0, _vein_share(args))
-    print(f"tip set ({args.split}, {n} images, {100 * args.vein_share:.0f}% over veins along the needle) in {args.out}")
+    _tip_set(Path(args.out), args.split, n, args.start or 0, **_site_shares(args))
+    print(f"tip set ({args.split}, {n} images, {100 * args.vein_share:.0f}% over veins along the needle, "
+          f"{100 * args.junction_share:.0f}% of those near a junction) in {args.out}")
     return 0
 
 
@@ -367,9 +370,10 @@ def _eval(args) -> int:
     torch.set_num_threads(args.threads)
     scenario = load_scenario(args.scenario)
     detector = TipDetector(Path(args.weights) if args.weights else None)
-    samples = tip_samples(scenario, args.n, HELDOUT_SEEDS, start=args.start, vein_share=_vein_share(args))
+    shares = _site_shares(args)
+    samples = tip_samples(scenario, args.n, HELDOUT_SEEDS, start=args.start, **shares)
     result = {"kind": "tip", "scenario": args.scenario or "default", "heldout_seeds": f"{HELDOUT_SEEDS.start}+{args.start}",
-              "vein_share": args.vein_share,
+              **shares,
               **evaluate_tip(detector, samples, np.random.default_rng(args.start))}
     for mode in ("track", "acquire"):
         m = result[mode]
@@ -463,6 +467,8 @@ def build_parser() -> argparse.ArgumentParser:
                    f"puncture: default {PUNCTURE_SEED_OFFSET}; puncture writers on disjoint offsets can share --out)")
     d.add_argument("--vein-share", type=float, default=0.0, help="tip: share of images with the tip where a "
                    "procedure puts it, near a vein running along the needle (the rest anywhere in the field)")
+    d.add_argument("--junction-share", type=float, default=0.0, help="tip: share of those vein sites within 0.15 mm "
+                   "of where the vein meets another vessel")
     d.add_argument("--speeds", type=float, nargs=2, default=(0.05, 0.3), metavar=("LO", "HI"),
                    help="puncture: insertion speeds drawn from this range, mm/s (default 0.05 0.3)")
     d.add_argument("--out", required=True)
@@ -497,6 +503,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--weights", default=None)
     e.add_argument("--vein-share", type=float, default=0.0, help="tip: share of images with the tip near a vein "
                    "running along the needle, as in a procedure (see rvc dataset tip)")
+    e.add_argument("--junction-share", type=float, default=0.0, help="tip: share of those near a vessel junction")
     e.add_argument("--set", default=None, help="puncture: score on this rendered held-out set (rvc dataset puncture --split heldout) instead of rendering fresh sequences")
     e.add_argument("--threads", type=int, default=2)
     e.add_argument("--out", required=True, help="metrics JSON")

@@ -85,3 +85,29 @@ def test_tip_placements_near_veins_when_asked():
         d = pose.translation[:2] - pts
         # within two radii across and 0.2 mm along the heading of a vein point running along it
         assert np.any((np.abs(d @ across) <= 2 * radii + 1e-9) & (np.abs(d @ heading) <= 0.2e-3 + 1e-9))
+
+
+def test_vein_junction_points_are_vein_points_near_another_vessel():
+    eye = Eye(EyeConfig(), 3)
+    heading = np.array([1.0, 0.0])
+    pts, _ = eye.vein_points_along(heading)
+    near, radii = eye.vein_junctions_along(heading, within_m=0.15e-3)
+    assert 0 < len(near) < len(pts) and len(near) == len(radii)
+    assert all(np.any(np.all(np.isclose(pts, p), axis=1)) for p in near)  # a subset of the vein points
+    for p in near[::5]:
+        own = eye.nearest_vessel(p).index
+        others = np.concatenate([v.xy for j, v in enumerate(eye.vessels) if j != own])
+        assert np.min(np.hypot(*(others - p).T)) < 0.15e-3
+
+
+def test_junction_share_zero_draws_the_same_placements():
+    from rvc.config import load_scenario
+    from rvc.sim.datasets import random_needle_joints
+    from rvc.sim.world import SimWorld
+
+    world = SimWorld(load_scenario(), render=False)
+    a = [random_needle_joints(world, np.random.default_rng(k), vein_share=1.0) for k in range(5)]
+    b = [random_needle_joints(world, np.random.default_rng(k), vein_share=1.0, junction_share=0.0) for k in range(5)]
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    c = [random_needle_joints(world, np.random.default_rng(k), vein_share=1.0, junction_share=1.0) for k in range(5)]
+    assert not all(np.array_equal(x, y) for x, y in zip(a, c))

@@ -37,8 +37,9 @@ def test_compare_refuses_a_folder_that_is_no_campaign(tmp_path, capsys):
     assert "not a campaign folder" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("argv", [["dataset", "tip", "--vein-share", "1.5"], ["eval", "tip", "--vein-share", "-0.1"]])
-def test_a_vein_share_outside_0_1_is_refused_before_anything_is_rendered(argv, tmp_path, capsys):
+@pytest.mark.parametrize("argv", [["dataset", "tip", "--vein-share", "1.5"], ["eval", "tip", "--vein-share", "-0.1"],
+                                  ["dataset", "tip", "--junction-share", "2"], ["eval", "tip", "--junction-share", "-1"]])
+def test_a_site_share_outside_0_1_is_refused_before_anything_is_rendered(argv, tmp_path, capsys):
     assert main([*argv, "--out", str(tmp_path / "d")]) == 2
-    assert "--vein-share must be in [0, 1]" in capsys.readouterr().err
+    assert f"{argv[2]} must be in [0, 1]" in capsys.readouterr().err
     assert not (tmp_path / "d").exists()

@@ -43,13 +43,15 @@ def random_scenario(base: Scenario, rng: np.random.Generator) -> Scenario:
     return dataclasses.replace(base, seed=int(rng.integers(0, 2**31 - 1)), eye=eye, microscope=mic, faults=())
 
 
-def random_needle_joints(world: SimWorld, rng: np.random.Generator, vein_share: float = 0.0) -> np.ndarray:
+def random_needle_joints(world: SimWorld, rng: np.random.Generator, vein_share: float = 0.0,
+                         junction_share: float = 0.0) -> np.ndarray:
     """Joints that put the tip somewhere over the field, from high above to pressing.
 
     With probability ``vein_share`` the tip is put where a procedure puts it instead: within
     two radii across and 0.2 mm along the needle's heading from a vein that runs along it (the sites
     :func:`rvc.trials.campaign.simulated_click` picks), where a thin needle over a dark vein
-    is hardest to see."""
+    is hardest to see; of those, a ``junction_share`` near where that vein meets another vessel
+    (:meth:`rvc.sim.eye.Eye.vein_junctions_along`)."""
     q = np.zeros(5)
     q[3:] = np.deg2rad(rng.uniform(-12, 12, 2))
     pose = world.kin.tip_pose(q)  # with the stages at zero
@@ -57,6 +59,10 @@ def random_needle_joints(world: SimWorld, rng: np.random.Generator, vein_share: 
     if vein_share > 0 and rng.uniform() < vein_share:
         heading = pose.rotation[:2, 2] / np.linalg.norm(pose.rotation[:2, 2])
         points, radii = world.eye.vein_points_along(heading)
+        if junction_share > 0 and rng.uniform() < junction_share:
+            near, near_r = world.eye.vein_junctions_along(heading)
+            if len(near):
+                points, radii = near, near_r
         if len(points):
             k = int(rng.integers(len(points)))
             across = np.array([-heading[1], heading[0]])
@@ -69,9 +75,10 @@ def random_needle_joints(world: SimWorld, rng: np.random.Generator, vein_share: 
     return q
 
 
-def tip_samples(base: Scenario, n: int, seeds: range, start: int = 0, per_world: int = 30, vein_share: float = 0.0):
+def tip_samples(base: Scenario, n: int, seeds: range, start: int = 0, per_world: int = 30, vein_share: float = 0.0,
+                junction_share: float = 0.0):
     """Yield ``n`` (image RGB uint8, tip (u, v), meta) samples; worlds from ``seeds[start:]``;
-    ``vein_share``: see :func:`random_needle_joints`."""
+    ``vein_share``, ``junction_share``: see :func:`random_needle_joints`."""
     made, k = 0, start
     while made < n:
         rng = np.random.default_rng(seeds[k])
@@ -80,7 +87,7 @@ def tip_samples(base: Scenario, n: int, seeds: range, start: int = 0, per_world:
         for _ in range(per_world):
             if made >= n:
                 break
-            world.place_needle(random_needle_joints(world, rng, vein_share))
+            world.place_needle(random_needle_joints(world, rng, vein_share, junction_share))
             t = float(rng.uniform(0, 60))
             scene = world.render_scene(t)
             tip = world.tissue.state.tip
@@ -98,11 +105,12 @@ def tip_samples(base: Scenario, n: int, seeds: range, start: int = 0, per_world:
 
 
 def write_tip_set(base: Scenario, out: Path, n: int, seeds: range, start: int = 0, progress=None,
-                  vein_share: float = 0.0) -> Path:
+                  vein_share: float = 0.0, junction_share: float = 0.0) -> Path:
     """Render a tip set to ``out``: ``img_NNNNN.png`` and ``labels.jsonl``."""
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "labels.jsonl", "w") as f:
-        for i, (image, (u, v), meta) in enumerate(tip_samples(base, n, seeds, start, vein_share=vein_share)):
+        for i, (image, (u, v), meta) in enumerate(tip_samples(base, n, seeds, start, vein_share=vein_share,
+                                                              junction_share=junction_share)):
             name = f"img_{i:05d}.png"
             cv2.imwrite(str(out / name), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
             f.write(json.dumps({"file": name, "u": u, "v": v, **meta}) + "\n")

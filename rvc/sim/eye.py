@@ -122,6 +122,26 @@ class Eye:
             radii.append(v.radius[along])
         return np.concatenate(pts), np.concatenate(radii)
 
+    def vein_junctions_along(self, heading, min_cos: float = 0.7, within_m: float = 0.15e-3):
+        """The points of :meth:`vein_points_along` within ``within_m`` of another vessel's
+        centreline (where the vein branches from, joins or crosses another), and their radii:
+        there the vein's end under a needle lying along it looks like a tip to the tracker
+        (out/trials_s27 trial 3)."""
+        h = np.asarray(heading, float)[:2]
+        h = h / np.linalg.norm(h)
+        pts, radii = [np.zeros((0, 2))], [np.zeros(0)]
+        for i, v in enumerate(self.vessels):
+            if v.kind != VEIN:
+                continue
+            tang = np.gradient(v.xy, axis=0)
+            along = np.abs(tang @ h) / np.linalg.norm(tang, axis=1) > min_cos
+            others = np.concatenate([w.xy for j, w in enumerate(self.vessels) if j != i])
+            near = np.array([np.min(np.hypot(*(others - p).T)) < within_m for p in v.xy]) if len(others) else \
+                np.zeros(len(v.xy), bool)
+            pts.append(v.xy[along & near])
+            radii.append(v.radius[along & near])
+        return np.concatenate(pts), np.concatenate(radii)
+
     # --------------------------------------------------------------- raster maps
     def rasterize(self, texel_m: float):
         """Maps for the renderer over the vessel region, texel (0, 0) at ``origin_xy``.
