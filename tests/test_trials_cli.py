@@ -1,5 +1,6 @@
 """`rvc trials` input checks and the campaign summary keys (DESIGN.md contract)."""
 
+import numpy as np
 import pytest
 
 from rvc.cli import main
@@ -43,3 +44,18 @@ def test_a_site_share_outside_0_1_is_refused_before_anything_is_rendered(argv, t
     assert main([*argv, "--out", str(tmp_path / "d")]) == 2
     assert f"{argv[2]} must be in [0, 1]" in capsys.readouterr().err
     assert not (tmp_path / "d").exists()
+
+
+def test_the_simulated_click_takes_a_vein_within_60_degrees_when_none_runs_within_45(monkeypatch):
+    from rvc.config import load_scenario
+    from rvc.sim.world import SimWorld
+    from rvc.trials.campaign import simulated_click
+
+    world = SimWorld(load_scenario(), render=False)
+    real = world.eye.vein_points_along
+    monkeypatch.setattr(world.eye, "vein_points_along",
+                        lambda heading, min_cos=0.7: real(heading, 0.0) if min_cos <= 0.5 else real(heading, 1.1))
+    target, goal = simulated_click(world, np.random.default_rng(0))
+    assert target.shape == (3,) and goal.shape == (2,)
+    with pytest.raises(RuntimeError, match="no vein in view runs along the needle"):
+        simulated_click(world, np.random.default_rng(0), (0.7,))

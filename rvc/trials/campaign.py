@@ -33,6 +33,7 @@ TRIAL_LIMIT_S = 150.0
 SUCCESS_XY_UM = 30.0
 EDGE_PX = 60  # simulated clicks stay this far inside the image
 SPARE_EYES = 5
+CLICK_MIN_COS = (0.7, 0.5)  # a clicked vein runs within 45 degrees of the needle heading, failing that 60
 NO_MPC_PARAMS = dict(mpc=False, align_speed_m_s=0.25e-3, lower_speed_m_s=0.1e-3)
 
 
@@ -46,23 +47,28 @@ def real_detectors(world: SimWorld):
     return (TipDetector(reacquire_below=0.05), NccContactDetector(card["gamma"], card["template_px"], card["roi_px"]), PunctureDetector())
 
 
-def simulated_click(world: SimWorld, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """The surgeon's goal click: a vein point in view, running along the needle heading.
+def simulated_click(world: SimWorld, rng: np.random.Generator,
+                    min_cos: tuple[float, ...] = CLICK_MIN_COS) -> tuple[np.ndarray, np.ndarray]:
+    """The surgeon's goal click: a vein point in view, running along the needle heading (within
+    45 degrees; failing that within 60, as a surgeon takes the vein most nearly along the
+    needle: the RCM plans turn the tool from site to site, and an 8-eye campaign stopped on
+    an eye whose veins in view no longer ran within 45 degrees of it).
 
     Returns the point on the vein's top surface (world, m) and its pixel.
     """
     heading = world.tip_pose.rotation[:2, 2]
-    points, pixels = [], []
-    for x, y in world.eye.vein_points_along(heading)[0]:
-        p = np.array([x, y, world.eye.surface_z((x, y))])
-        u, vv = project(world.camera_state, p[None])[0]
-        if EDGE_PX <= u <= 640 - EDGE_PX and EDGE_PX <= vv <= 480 - EDGE_PX:
-            points.append(p)
-            pixels.append((u, vv))
-    if not points:
-        raise RuntimeError(f"eye seed {world.scenario.seed}: no vein in view runs along the needle")
-    k = int(rng.integers(len(points)))
-    return points[k], np.array(pixels[k])
+    for cos in min_cos:
+        points, pixels = [], []
+        for x, y in world.eye.vein_points_along(heading, cos)[0]:
+            p = np.array([x, y, world.eye.surface_z((x, y))])
+            u, vv = project(world.camera_state, p[None])[0]
+            if EDGE_PX <= u <= 640 - EDGE_PX and EDGE_PX <= vv <= 480 - EDGE_PX:
+                points.append(p)
+                pixels.append((u, vv))
+        if points:
+            k = int(rng.integers(len(points)))
+            return points[k], np.array(pixels[k])
+    raise RuntimeError(f"eye seed {world.scenario.seed}: no vein in view runs along the needle")
 
 
 def operator_preposition(world: SimWorld, target: np.ndarray, rng: np.random.Generator, distance_m: tuple[float, float],
@@ -236,12 +242,12 @@ def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int,
 
 
 def eye_world(scenario: Scenario, eye: int) -> SimWorld:
-    """Eye number ``eye``; one with no vein in view running along the needle is replaced by a spare
-    (seed + 1000 k), as a lab would take another eye."""
+    """Eye number ``eye``; one with no vein in view running within 45 degrees of the needle is
+    replaced by a spare (seed + 1000 k), as a lab would take another eye."""
     for spare in range(SPARE_EYES + 1):
         world = SimWorld(scenario.with_seed(scenario.seed + eye + 1000 * spare))
         try:
-            simulated_click(world, np.random.default_rng(0))
+            simulated_click(world, np.random.default_rng(0), CLICK_MIN_COS[:1])
             return world
         except RuntimeError:
             continue
