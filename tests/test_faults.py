@@ -48,12 +48,12 @@ def test_a_bumped_or_zoomed_microscope_is_ridden_through_by_goal_re_registration
 
 
 def test_an_eye_without_a_usable_vein_is_replaced_by_a_spare_not_fatal():
-    # eye seed 103 shows no vein running along the needle: the fault campaign once stopped there
+    # eye seed 103 shows no vein running within 45 degrees of the needle: the fault campaign once stopped there
     from rvc.sim.world import SimWorld
-    from rvc.trials.campaign import eye_world, simulated_click
+    from rvc.trials.campaign import CLICK_MIN_COS, eye_world, simulated_click
 
     with pytest.raises(RuntimeError, match="no vein in view"):
-        simulated_click(SimWorld(load_scenario().with_seed(103)), np.random.default_rng(0))
+        simulated_click(SimWorld(load_scenario().with_seed(103)), np.random.default_rng(0), CLICK_MIN_COS[:1])
     assert eye_world(load_scenario().with_seed(103), 0).scenario.seed == 1103
 
 
