@@ -110,14 +110,8 @@ class Eye:
         """Centreline points (N, 2) of the veins where they run along the XY direction
         ``heading`` (|cos| of the angle above ``min_cos``: the sites a surgeon cannulates
         with a needle coming from that side), and the outer radius at each."""
-        h = np.asarray(heading, float)[:2]
-        h = h / np.linalg.norm(h)
         pts, radii = [np.zeros((0, 2))], [np.zeros(0)]
-        for v in self.vessels:
-            if v.kind != VEIN:
-                continue
-            tang = np.gradient(v.xy, axis=0)
-            along = np.abs(tang @ h) / np.linalg.norm(tang, axis=1) > min_cos
+        for _, v, along in self._veins_along(heading, min_cos):
             pts.append(v.xy[along])
             radii.append(v.radius[along])
         return np.concatenate(pts), np.concatenate(radii)
@@ -127,20 +121,22 @@ class Eye:
         centreline (where the vein branches from, joins or crosses another), and their radii:
         there the vein's end under a needle lying along it looks like a tip to the tracker
         (out/trials_s27 trial 3)."""
-        h = np.asarray(heading, float)[:2]
-        h = h / np.linalg.norm(h)
         pts, radii = [np.zeros((0, 2))], [np.zeros(0)]
-        for i, v in enumerate(self.vessels):
-            if v.kind != VEIN:
-                continue
-            tang = np.gradient(v.xy, axis=0)
-            along = np.abs(tang @ h) / np.linalg.norm(tang, axis=1) > min_cos
-            others = np.concatenate([w.xy for j, w in enumerate(self.vessels) if j != i])
-            near = np.array([np.min(np.hypot(*(others - p).T)) < within_m for p in v.xy]) if len(others) else \
-                np.zeros(len(v.xy), bool)
+        for i, v, along in self._veins_along(heading, min_cos):
+            others = np.concatenate([w.xy for j, w in enumerate(self.vessels) if j != i] or [np.zeros((0, 2))])
+            near = np.array([len(others) > 0 and np.min(np.hypot(*(others - p).T)) < within_m for p in v.xy])
             pts.append(v.xy[along & near])
             radii.append(v.radius[along & near])
         return np.concatenate(pts), np.concatenate(radii)
+
+    def _veins_along(self, heading, min_cos: float):
+        """(index, vein, mask of its points running along ``heading``) for every vein."""
+        h = np.asarray(heading, float)[:2]
+        h = h / np.linalg.norm(h)
+        for i, v in enumerate(self.vessels):
+            if v.kind == VEIN:
+                tang = np.gradient(v.xy, axis=0)
+                yield i, v, np.abs(tang @ h) / np.linalg.norm(tang, axis=1) > min_cos
 
     # --------------------------------------------------------------- raster maps
     def rasterize(self, texel_m: float):
