@@ -123,8 +123,11 @@ class Eye:
         (out/trials_s27 trial 3)."""
         pts, radii = [np.zeros((0, 2))], [np.zeros(0)]
         for i, v, along in self._veins_along(heading, min_cos):
-            others = np.concatenate([w.xy for j, w in enumerate(self.vessels) if j != i] or [np.zeros((0, 2))])
-            near = np.array([len(others) > 0 and np.min(np.hypot(*(others - p).T)) < within_m for p in v.xy])
+            others = [w.xy for j, w in enumerate(self.vessels) if j != i]
+            if not others:
+                continue
+            gap = np.linalg.norm(v.xy[:, None, :] - np.concatenate(others)[None], axis=2).min(axis=1)
+            near = gap < within_m
             pts.append(v.xy[along & near])
             radii.append(v.radius[along & near])
         return np.concatenate(pts), np.concatenate(radii)
