@@ -83,3 +83,34 @@ def scene_to_screen(point, position, wxyz, fov_rad: float, aspect: float) -> tup
         raise ValueError("the point is behind the camera")
     t = np.tan(fov_rad / 2.0)
     return float((p[0] / p[2] / (t * aspect) + 1) / 2), float((p[1] / p[2] / t + 1) / 2)
+
+
+def vessel_ribbons(eye, kind: str, half_width_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """One triangle mesh (vertices in scene units, faces) for every vessel of ``kind`` inside the
+    square patch of half-width ``half_width_m`` about the eye's centre: a flat ribbon along each
+    centreline as wide as the vessel, at the height of its top.  One mesh per kind keeps the
+    browser's draw calls to two however many vessels there are (a line node per vessel cost the
+    software-rendered page two thirds of its frame rate)."""
+    verts, faces, n = [], [], 0
+    for v in eye.vessels:
+        if v.kind != kind or len(v.xy) < 2:
+            continue
+        inside = np.all(np.abs(v.xy - eye.center_xy) < half_width_m, axis=1)
+        tangent = np.gradient(v.xy, axis=0)
+        tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
+        normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1) * v.radius[:, None]
+        z = np.array([eye.vessel_center_z(p, r) + r for p, r in zip(v.xy, v.radius)])
+        # runs of consecutive points inside the patch
+        edges = np.flatnonzero(np.diff(np.r_[0, inside.astype(int), 0]))
+        for a, b in zip(edges[::2], edges[1::2]):
+            if b - a < 2:
+                continue
+            left = np.column_stack([v.xy[a:b] + normal[a:b], z[a:b]])
+            right = np.column_stack([v.xy[a:b] - normal[a:b], z[a:b]])
+            verts.append(np.stack([left, right], axis=1).reshape(-1, 3))  # left_i at 2i, right_i at 2i + 1
+            i = n + 2 * np.arange(b - a - 1)
+            faces.append(np.concatenate([np.stack([i, i + 1, i + 2], 1), np.stack([i + 1, i + 3, i + 2], 1)]))
+            n += 2 * (b - a)
+    if not verts:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    return np.concatenate(verts) * MM, np.concatenate(faces)

@@ -26,12 +26,12 @@ import viser
 import viser.transforms as vtf
 
 from app.controller import Controller, Snapshot
-from app.geometry import MM, ImagePlane, ray_to_pixel, tilted_rotation
+from app.geometry import MM, ImagePlane, ray_to_pixel, tilted_rotation, vessel_ribbons
 from app.overlay import draw_overlay
 from rvc.perception.goal_check import goal_warnings
 from rvc.procedure.navigation import ACTIVE, Phase
 from rvc.robot.kinematics import urdf_xml
-from rvc.sim.eye import VEIN
+from rvc.sim.eye import ARTERY, VEIN
 from rvc.trials.campaign import real_detectors
 
 RCM_LIMIT_UM = 22.0  # paper: largest RCM error over the trials
@@ -171,6 +171,8 @@ class Console:
         from viser.extras import ViserUrdf
 
         sc, world = self.server.scene, self.controller.world
+        sc.configure_default_lights(cast_shadow=False)
+        sc.configure_environment_map(hdri=None)
         snap = self.controller.snapshot()
         image = snap.image if snap.image is not None else np.zeros((480, 640, 3), np.uint8)
         self.feed = sc.add_image("/feed", image, *FEED.render_size, format="jpeg", jpeg_quality=JPEG_QUALITY,
@@ -210,16 +212,10 @@ class Console:
         faces = np.concatenate([np.stack([i, i + 1, i + n], -1), np.stack([i + 1, i + n + 1, i + n], -1)])
         faces = faces.reshape(-1, 3)
         sc.add_mesh_simple("/eye/retina", verts, faces, color=(0.93, 0.62, 0.45), side="double")
-        for k, v in enumerate(eye.vessels):
-            inside = np.all(np.abs(v.xy - c) < PATCH_MM * 1e-3, axis=1)
-            if inside.sum() < 2:
-                continue
-            pts = np.array([[*p, eye.vessel_center_z(p, r)] for p, r in zip(v.xy[inside], v.radius[inside])]) * MM
-            segs = np.stack([pts[:-1], pts[1:]], axis=1)
-            jumps = np.linalg.norm(segs[:, 1] - segs[:, 0], axis=1) < 0.1  # skip gaps where it left the patch
-            colour = (0.45, 0.05, 0.1) if v.kind == VEIN else (0.9, 0.15, 0.15)
-            sc.add_line_segments(f"/eye/vessel_{k}", segs[jumps], colors=colour,
-                                 thickness=float(2 * v.radius[inside].mean() * MM))  # the vessel's diameter, mm
+        for kind, colour in ((VEIN, (0.45, 0.05, 0.1)), (ARTERY, (0.9, 0.15, 0.15))):
+            verts, faces = vessel_ribbons(eye, kind, PATCH_MM * 1e-3)
+            if len(faces):
+                sc.add_mesh_simple(f"/eye/{kind}s", verts, faces, color=colour, side="double")
 
     def _update_scene(self, s: Snapshot) -> None:
         self.robot.update_cfg(s.q * self._q_scale)

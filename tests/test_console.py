@@ -8,7 +8,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from app.geometry import ImagePlane, ray_to_pixel, scene_to_screen, screen_ray, tilted_rotation
+from app.geometry import MM, ImagePlane, ray_to_pixel, scene_to_screen, screen_ray, tilted_rotation, vessel_ribbons
 from app.overlay import draw_overlay, path_pixels
 from app.server import FEED, ConsoleError, check_host, check_port_free, scaled_urdf
 from rvc.cli import build_parser, main
@@ -137,3 +137,24 @@ def test_empty_passcode_is_refused(capsys):
 def test_feed_rate_is_checked(capsys):
     assert main(["console", "--feed-fps", "0"]) == 2
     assert "--feed-fps must be in 1..120" in capsys.readouterr().err
+
+
+def test_vessel_ribbons_are_as_wide_as_the_vessels_and_stay_in_the_patch():
+    from rvc.config import load_scenario
+    from rvc.sim.eye import ARTERY, VEIN, Eye
+
+    sc = load_scenario(None)
+    eye = Eye(sc.eye, sc.seed)
+    half = 1.5e-3
+    for kind in (VEIN, ARTERY):
+        verts, faces = vessel_ribbons(eye, kind, half)
+        assert len(faces) and faces.max() < len(verts)
+        left, right = verts[0::2] / MM, verts[1::2] / MM  # the two edges at each centreline point
+        mid = (left + right) / 2
+        assert np.all(np.abs(mid[:, :2] - eye.center_xy) < half)
+        hits = [eye.nearest_vessel(m[:2], kind) for m in mid]
+        on_centre = np.array([h.distance < 1e-9 for h in hits])
+        width_ok = np.array([abs(np.linalg.norm(a[:2] - b[:2]) - 2 * h.radius) < 1e-9 for a, b, h in zip(left, right, hits)])
+        top_ok = np.array([abs(m[2] - eye.vessel_center_z(h.point, h.radius) - h.radius) < 1e-9 for m, h in zip(mid, hits)])
+        # where two vessels cross, the nearest centreline may be the other one's: nearly every point matches
+        assert on_centre.mean() > 0.97 and width_ok[on_centre].mean() > 0.97 and top_ok[on_centre].mean() > 0.97

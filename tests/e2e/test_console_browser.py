@@ -33,6 +33,14 @@ SHOTS = Path("out/console_e2e")
 RAF_FPS = """() => new Promise(done => { let n = 0; const t0 = performance.now(); const f = () => { n++;
   if (performance.now() - t0 < 2000) requestAnimationFrame(f); else done(n * 1000 / (performance.now() - t0)); };
   requestAnimationFrame(f); })"""  # the page's animation frames per second (the canvas redraws at most this often)
+CLICK_WATCH = """() => { const w = window.rvcClickWatch = {};
+  document.addEventListener('pointerdown', e => { w.down = e.timeStamp; }, {capture: true, once: true});
+  const obs = new MutationObserver(() => { const g = document.querySelector('#rvc-goal');
+    if (w.down !== undefined && g && g.textContent.trim() !== '-') { w.shown = performance.now(); obs.disconnect(); } });
+  obs.observe(document.body, {subtree: true, childList: true, characterData: true}); }"""
+# in the page: from the input event's own timestamp (so the time it queued behind rendering counts) to the
+# DOM showing the goal, without the test's round trips to the browser
+CLICK_SHOWN_MS = "() => window.rvcClickWatch.shown - window.rvcClickWatch.down"
 LARGEST_CANVAS = """() => { const r = [...document.querySelectorAll('canvas')].map(c => c.getBoundingClientRect())
   .sort((a, b) => b.width * b.height - a.width * a.height)[0];
   return {x: r.x, y: r.y, width: r.width, height: r.height}; }"""  # the 3-D canvas (uPlot draws on small ones)
@@ -147,11 +155,14 @@ def test_three_clicks_to_hold_in_chromium(console, browser):
 
     # Click 1: a vein point near the needle, from the world's truth, clicked where the browser shows it.
     goal = _goal(console)
+    page.evaluate(CLICK_WATCH)
     t_click = time.perf_counter()
     _click_pixel(page, client, goal)
     _wait(page, lambda: _text(page, "#rvc-goal") != "-", 10, "the goal readout", step_ms=5)
     click_ms = (time.perf_counter() - t_click) * 1e3
     click_in_ms = (console.click_at - t_click) * 1e3
+    _wait(page, lambda: page.evaluate("() => window.rvcClickWatch.shown !== undefined"), 10, "the page's click watch")
+    click_page_ms = page.evaluate(CLICK_SHOWN_MS)
     set_goal = ctrl.snapshot().goal_px
     assert set_goal is not None and np.hypot(*(np.asarray(set_goal) - goal)) < 2.5, (set_goal, goal)
     page.screenshot(path=str(SHOTS / "1_goal.png"), timeout=120_000)
@@ -177,8 +188,8 @@ def test_three_clicks_to_hold_in_chromium(console, browser):
     print(f"\nfeed received by Chromium: {fps:.1f} frames/s while the procedure ran, page at {raf_fps:.1f} "
           "animation frames/s "
           f"(sim {rtf:.2f}x real time, camera {1 / ctrl.world.frame_period:.0f} Hz); "
-          f"click to goal readout in the browser {click_ms:.0f} ms (browser to server {click_in_ms:.0f} ms, "
-          f"server {console.click_ms:.0f} ms); "
+          f"click to goal readout {click_page_ms:.0f} ms in the page (the test's view, with its round trips to the "
+          f"browser: {click_ms:.0f} ms; browser to server {click_in_ms:.0f} ms, server {console.click_ms:.0f} ms); "
           f"procedure {snap.sim_t - sim0:.1f} s sim in {wall:.0f} s wall; RCM max {snap.rcm_max_um or float('nan'):.1f} um")
     assert state == "hold", f"the procedure ended in {state}: {snap.message}"
     assert ctrl.world.truth().phase == "lumen"
