@@ -111,3 +111,17 @@ def test_junction_share_zero_draws_the_same_placements():
     assert all(np.array_equal(x, y) for x, y in zip(a, b))
     c = [random_needle_joints(world, np.random.default_rng(k), vein_share=1.0, junction_share=1.0) for k in range(5)]
     assert not all(np.array_equal(x, y) for x, y in zip(a, c))
+
+
+def test_clear_above_never_claims_a_point_at_or_below_the_surface():
+    eye = Eye(EyeConfig(), 3)
+    rng = np.random.default_rng(0)
+    # points over vessels (where the bound is tightest) and anywhere in the field
+    on_vessels = np.concatenate([v.xy for v in eye.vessels])[rng.integers(0, 10**9, 1500) % sum(len(v.xy) for v in eye.vessels)]
+    xy = np.concatenate([on_vessels + rng.normal(0, 30e-6, on_vessels.shape), eye.center_xy + rng.uniform(-3e-3, 3e-3, (1500, 2))])
+    surface = np.array([eye.surface_z(p) for p in xy])
+    for dz in (-50e-6, 0.0, 1e-6, 60e-6, 200e-6):
+        clear = np.array([eye.clear_above(p, z + dz) for p, z in zip(xy, surface)])
+        assert not clear[np.full(len(xy), dz <= 0)].any()
+        if dz >= 200e-6:
+            assert clear.all()  # a needle 0.2 mm up skips the search everywhere in the field

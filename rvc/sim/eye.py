@@ -63,6 +63,7 @@ class Eye:
         rng = np.random.default_rng([seed, 0xE7E])
         self.vessels: tuple[Vessel, ...] = tuple(self._generate(rng))
         self._index_segments()
+        self._radius_max = max(float(v.radius.max()) for v in self.vessels) if self.vessels else 0.0
 
     # ------------------------------------------------------------------ surface
     def retina_z(self, x, y):
@@ -83,6 +84,17 @@ class Eye:
             zc = self.vessel_center_z(hit.point, hit.radius)
             z = max(z, zc + np.sqrt(hit.radius**2 - hit.distance**2))
         return z
+
+    def clear_above(self, xy, z: float) -> bool:
+        """Whether height ``z`` is certainly above the tissue at ``xy`` (``z > surface_z(xy)``), known
+        without the vessel search: a vessel's top rises at most ``(2 - 2 EMBED_FRACTION) r`` above the
+        retina under its centreline, which is within ``r`` of ``xy`` where it covers ``xy``."""
+        r = self._radius_max
+        rho = float(np.hypot(xy[0] - self.center_xy[0], xy[1] - self.center_xy[1])) + r
+        if rho >= self.radius_m:
+            return False
+        slope = rho / np.sqrt(self.radius_m**2 - rho**2)  # the cup's steepest within r of xy
+        return z > float(self.retina_z(xy[0], xy[1])) + r * (2.0 - 2.0 * EMBED_FRACTION + slope)
 
     def nearest_vessel(self, xy, kind: str | None = None) -> VesselHit | None:
         """Nearest vessel centreline to ``xy`` (optionally only veins or arteries),

@@ -104,6 +104,8 @@ class NeedleTissue:
     # ------------------------------------------------------------------ phases
     def _on_surface(self, p, n, heading, t):
         s, eye = self.state, self.eye
+        if s.phase == FREE and eye.clear_above(p, p[2]):
+            return p  # the surface search below could only say the same
         surface = eye.surface_z(p[:2])
         press = surface - p[2]
         if press <= 0.0 and s.phase == FREE:
