@@ -87,13 +87,17 @@ def _bench_perception(frames, threads: int) -> dict:
     from rvc.perception.weights import load_weights
     from rvc.types import Frame
 
+    from rvc.perception.int8 import int8_supported, ranges_path
+    from rvc.perception.tip_detector import DEFAULT_WEIGHTS as TIP_WEIGHTS
+
     torch.set_num_threads(threads)
     tip = TipDetector()
+    tip8 = TipDetector(int8=True) if int8_supported() and ranges_path(TIP_WEIGHTS).is_file() else None
     card = json.loads(CONTACT_CARD.read_text()) if CONTACT_CARD.is_file() else {}
     ncc = NccContactDetector(card.get("gamma", 0.18), card.get("template_px", 48), card.get("roi_px", 128))
     shipped = PUNCTURE_WEIGHTS.is_file()
     puncture = (load_weights(PunctureNet(), PUNCTURE_WEIGHTS) if shipped else PunctureNet().eval()).for_inference()
-    ms = {"tip": [], "ncc": [], "retina": [], "puncture": []}
+    ms = {"tip": [], "tip_int8": [], "ncc": [], "retina": [], "puncture": []}
     around, hidden = frames[0][1], None
     ncc.start(frames[0][0], around)
     retina = RetinaMotion(frames[0][0])
@@ -101,6 +105,10 @@ def _bench_perception(frames, threads: int) -> dict:
         t0 = time.perf_counter()
         est = tip.track(Frame(image=image, t=k / SOURCE_HZ), around)
         t1 = time.perf_counter()
+        if tip8 is not None:
+            tip8.track(Frame(image=image, t=k / SOURCE_HZ), around)
+            ms["tip_int8"].append((time.perf_counter() - t1) * 1e3)
+            t1 = time.perf_counter()
         ncc.update(image, (est.u, est.v))
         t2 = time.perf_counter()
         retina.transform(image)
@@ -110,18 +118,23 @@ def _bench_perception(frames, threads: int) -> dict:
         for name, dt in (("tip", t1 - t0), ("ncc", t2 - t1), ("retina", t3 - t2), ("puncture", t4 - t3)):
             ms[name].append(dt * 1e3)
         around = (est.u, est.v)
-    med = {f"{k}_ms": float(np.median(v)) for k, v in ms.items()}
+    med = {f"{k}_ms": float(np.median(v)) for k, v in ms.items() if v}
     share = NETWORK_HZ / SOURCE_HZ
     frame_ms = med["tip_ms"] + med["ncc_ms"] + med["retina_ms"] + share * med["puncture_ms"]
     out = {**med, "puncture_share": share, "frame_ms": frame_ms, "budget_ms": 1e3 / SOURCE_HZ,
            "ratio_to_budget": frame_ms / (1e3 / SOURCE_HZ), "frames": len(frames), "torch_threads": torch.get_num_threads(),
-           "bf16": bf16_supported(),
+           "tip_precision": tip.precision, "puncture_bf16": bf16_supported(),
+           "frame_ms_tip_int8": frame_ms - med["tip_ms"] + med["tip_int8_ms"] if tip8 is not None else None,
            "puncture_weights": str(PUNCTURE_WEIGHTS) if shipped else "random init (no shipped weights: timing only)"}
     print(f"perception: tip {med['tip_ms']:.1f} ms + NCC {med['ncc_ms']:.2f} ms + retina motion {med['retina_ms']:.2f} ms"
           f" + puncture {med['puncture_ms']:.1f} ms "
           f"x 7/30 = {frame_ms:.1f} ms per frame ({out['ratio_to_budget']:.2f} of the 33 ms budget; "
-          f"{len(frames)} frames, {out['torch_threads']} torch threads, {'bfloat16' if out['bf16'] else 'float32'}"
+          f"{len(frames)} frames, {out['torch_threads']} torch threads, tip network {tip.precision}, puncture network "
+          f"{'bfloat16' if out['puncture_bf16'] else 'float32'}"
           f"{'' if shipped else ', puncture net random init: no ' + str(PUNCTURE_WEIGHTS.name) + ' yet'})")
+    if tip8 is not None:
+        print(f"perception with the int8 tip network ({med['tip_int8_ms']:.1f} ms): {out['frame_ms_tip_int8']:.1f} ms "
+              f"per frame ({out['frame_ms_tip_int8'] / out['budget_ms']:.2f} of the budget)")
     return out
 
 
@@ -155,10 +168,32 @@ def _site_shares(args) -> dict:
 def _dataset(args) -> int:
     if args.kind == "puncture":
         return _puncture_dataset(args)
+    if args.procedures is not None:
+        return _procedure_tip_set(args)
     n = args.n or 1500
     _tip_set(Path(args.out), args.split, n, args.start or 0, **_site_shares(args))
     print(f"tip set ({args.split}, {n} images, {100 * args.vein_share:.0f}% over veins along the needle, "
           f"{100 * args.junction_share:.0f}% of those near a junction) in {args.out}")
+    return 0
+
+
+def _procedure_tip_set(args) -> int:
+    import torch
+
+    from rvc.trials.procedure_frames import PROCEDURE_EYES, write_procedure_tip_set
+
+    if args.split != "train":
+        raise ValueError("--procedures writes training frames only (its eyes are never held out)")
+    if not 1 <= args.procedures <= 200:
+        raise ValueError(f"--procedures must be 1..200 eyes, got {args.procedures}")
+    torch.set_num_threads(1)
+    start = args.start or 0
+
+    def show(k, n, frames, misses):
+        print(f"procedure eyes: {k}/{n}, {frames} frames kept ({misses} tracker misses)", flush=True)
+
+    write_procedure_tip_set(load_scenario(), Path(args.out), args.procedures, start=start, progress=show)
+    print(f"procedure tip set (eyes {PROCEDURE_EYES.start + start}.., 6 procedures each) in {args.out}")
     return 0
 
 
@@ -223,6 +258,11 @@ def _train(args) -> int:
                       init=Path(args.init) if args.init else None, crop=args.crop,
                       log=lambda m: print(m, flush=True))
     print(json.dumps(facts))
+    from rvc.perception.int8 import ranges_path
+
+    if (stale := ranges_path(Path(args.out))).is_file():
+        stale.unlink()  # calibrated for the weights just replaced
+        print(f"removed {stale}: the new weights run in float until `rvc quantize --weights {args.out}`")
     return 0
 
 
@@ -369,18 +409,55 @@ def _eval(args) -> int:
 
     torch.set_num_threads(args.threads)
     scenario = load_scenario(args.scenario)
-    detector = TipDetector(Path(args.weights) if args.weights else None)
+    detector = TipDetector(Path(args.weights) if args.weights else None, int8=args.int8)
     shares = _site_shares(args)
     samples = tip_samples(scenario, args.n, HELDOUT_SEEDS, start=args.start, **shares)
     result = {"kind": "tip", "scenario": args.scenario or "default", "heldout_seeds": f"{HELDOUT_SEEDS.start}+{args.start}",
-              **shares,
+              "precision": detector.precision, **shares,
               **evaluate_tip(detector, samples, np.random.default_rng(args.start))}
     for mode in ("track", "acquire"):
         m = result[mode]
         print(f"tip {mode}: median {m['median_px']:.2f} px, p95 {m['p95_px']:.2f} px, "
-              f"low-confidence {100 * m['low_confidence_rate']:.1f}% ({m['median_ms']:.0f} ms/frame)")
+              f"low-confidence {100 * m['low_confidence_rate']:.1f}% ({m['median_ms']:.0f} ms/frame, {detector.precision})")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2))
+    return 0
+
+
+def _quantize(args) -> int:
+    """Activation ranges for the int8 tip network (:mod:`rvc.perception.int8`) from frames of training
+    worlds: a tracking crop about each tip, up to 40 px off as at run time, and every fifth frame whole."""
+    import torch
+
+    from rvc.perception.int8 import calibrate, ranges_path, save_ranges
+    from rvc.perception.tip_detector import DEFAULT_WEIGHTS
+    from rvc.perception.tip_net import TipNet, image_tensor
+    from rvc.perception.weights import load_weights
+    from rvc.sim.datasets import TRAIN_SEEDS, tip_samples
+
+    if args.n < 1:
+        raise ValueError(f"--n must be >= 1, got {args.n}")
+    torch.set_num_threads(args.threads)
+    weights = Path(args.weights) if args.weights else DEFAULT_WEIGHTS
+    net = load_weights(TipNet(), weights)
+    rng = np.random.default_rng(args.start)
+    roi = 128
+
+    def inputs():
+        samples = tip_samples(load_scenario(args.scenario), args.n, TRAIN_SEEDS, start=args.start,
+                              vein_share=args.vein_share)
+        for k, (image, (u, v), _) in enumerate(samples):
+            x0 = int(np.clip(round(u + rng.uniform(-40, 40) - roi / 2), 0, image.shape[1] - roi))
+            y0 = int(np.clip(round(v + rng.uniform(-40, 40) - roi / 2), 0, image.shape[0] - roi))
+            yield image_tensor(image[y0:y0 + roi, x0:x0 + roi])
+            if k % 5 == 0:
+                yield image_tensor(image)
+            _progress("calibration frames")(k + 1, args.n)
+
+    out = ranges_path(weights) if args.out is None else Path(args.out)
+    save_ranges(calibrate(net, inputs()), out)
+    print(f"int8 activation ranges of {weights.name} from {args.n} training frames (worlds {TRAIN_SEEDS.start}"
+          f"+{args.start}..): {out}")
     return 0
 
 
@@ -399,7 +476,8 @@ def _trials(args) -> int:
     if args.eyes < 1 or args.per_eye < 1 or args.jobs < 1:
         raise ValueError("--eyes, --per-eye and --jobs must be at least 1")
     mpc = "none" if args.no_mpc else "all" if args.mpc else "paper"
-    s = run_campaign(load_scenario(args.scenario), args.eyes, args.per_eye, mpc, args.jobs, Path(args.out), args.mode)
+    s = run_campaign(load_scenario(args.scenario), args.eyes, args.per_eye, mpc, args.jobs, Path(args.out), args.mode,
+                     int8=args.int8)
     fmt = lambda d: "-" if d is None else f"mean {d['mean']:.1f}, max {d['max']:.1f}"  # noqa: E731
     print(f"{s['n_success']}/{s['n_trials']} success, {s['double_punctures']} double punctures, {s['aborted']} aborted; "
           f"xy error um {fmt(s['xy_error_um'])} (paper 9 / 16); RCM error um {fmt(s['rcm_error_um'])} (paper max 22); "
@@ -435,10 +513,14 @@ def _faults(args) -> int:
 
 
 def _console(args) -> int:
+    from functools import partial
+
     from app.server import serve
+    from rvc.trials.campaign import real_detectors
 
     console = serve(load_scenario(args.scenario), args.host, args.port, args.allow_remote, args.passcode,
-                    feed_fps=args.feed_fps, replay=Path(args.replay) if args.replay else None)
+                    detectors=partial(real_detectors, int8=args.int8), feed_fps=args.feed_fps,
+                    replay=Path(args.replay) if args.replay else None)
     try:
         while True:
             time.sleep(1.0)
@@ -469,6 +551,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "procedure puts it, near a vein running along the needle (the rest anywhere in the field)")
     d.add_argument("--junction-share", type=float, default=0.0, help="tip: share of those vein sites within 0.15 mm "
                    "of where the vein meets another vessel")
+    d.add_argument("--procedures", type=int, default=None, metavar="EYES",
+                   help="tip: frames of the autonomous procedure itself, six back to back on each of EYES eyes "
+                   "(every 4th frame and every tracker miss over 4 px; --start offsets the eye numbers)")
     d.add_argument("--speeds", type=float, nargs=2, default=(0.05, 0.3), metavar=("LO", "HI"),
                    help="puncture: insertion speeds drawn from this range, mm/s (default 0.05 0.3)")
     d.add_argument("--out", required=True)
@@ -505,9 +590,20 @@ def build_parser() -> argparse.ArgumentParser:
                    "running along the needle, as in a procedure (see rvc dataset tip)")
     e.add_argument("--junction-share", type=float, default=0.0, help="tip: share of those near a vessel junction")
     e.add_argument("--set", default=None, help="puncture: score on this rendered held-out set (rvc dataset puncture --split heldout) instead of rendering fresh sequences")
+    e.add_argument("--int8", action="store_true", help="tip: the network quantised to int8 (rvc quantize)")
     e.add_argument("--threads", type=int, default=2)
     e.add_argument("--out", required=True, help="metrics JSON")
     e.set_defaults(func=_eval)
+
+    q = sub.add_parser("quantize", help="calibrate the int8 tip network's activation ranges on training frames")
+    q.add_argument("--scenario", default=None)
+    q.add_argument("--n", type=int, default=128, help="training frames (a tracking crop each, every fifth whole)")
+    q.add_argument("--start", type=int, default=5000, help="offset into the training seed range")
+    q.add_argument("--vein-share", type=float, default=0.6, help="share of tips near a vein along the needle")
+    q.add_argument("--weights", default=None, help="float weights (default: the shipped tip network)")
+    q.add_argument("--threads", type=int, default=2)
+    q.add_argument("--out", default=None, help="ranges file (default: beside the weights, NAME.int8.pt)")
+    q.set_defaults(func=_quantize)
 
     u = sub.add_parser("tune", help="choose the NCC contact threshold gamma from example contacts")
     u.add_argument("kind", choices=["contact"])
@@ -528,6 +624,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--no-mpc", action="store_true", help="every trial without MPC")
     g.add_argument("--mpc", action="store_true", help="every trial with MPC (default: the first half without)")
     c.add_argument("--jobs", type=int, default=1, help="eyes run in parallel processes")
+    c.add_argument("--int8", action="store_true", help="the tip network quantised to int8 (faster; models/tip_net.md)")
     c.add_argument("--out", required=True)
     c.set_defaults(func=_trials)
 
@@ -554,6 +651,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                                  "(taking control then needs the operator passcode)")
     o.add_argument("--passcode", default=None, help="operator passcode to take control (with --allow-remote it is "
                                                     "required: default a random one, printed)")
+    o.add_argument("--int8", action="store_true", help="the tip network quantised to int8 (faster; models/tip_net.md)")
     o.add_argument("--feed-fps", type=float, default=30.0, help="most feed frames per second pushed to browsers "
                                                                "(lower it for slow browsers, e.g. software WebGL)")
     o.add_argument("--replay", default=None, help="replay a recorded trial (D/recordings/trial_NN.json from rvc trials; "

@@ -55,3 +55,60 @@ def test_bf16_tip_net_finds_the_same_peak():
     with torch.inference_mode():
         ref, out = decode(net(x)), decode(fast(x.contiguous(memory_format=torch.channels_last)))
     assert out[0].u == pytest.approx(ref[0].u, abs=0.5) and out[0].v == pytest.approx(ref[0].v, abs=0.5)
+
+
+def test_int8_tip_net_follows_the_float_map_and_its_ranges_round_trip(tmp_path):
+    from rvc.perception.int8 import calibrate, int8_supported, quantized, save_ranges
+
+    if not int8_supported():
+        pytest.skip("this PyTorch build has no x86 quantised kernels")
+    torch.manual_seed(0)
+    net = _with_trained_norms(TipNet())
+    calib = [torch.rand(1, 3, 128, 128) for _ in range(4)]
+    path = tmp_path / "tip.int8.pt"
+    save_ranges(calibrate(net, calib), path)
+    q = quantized(net, path)
+    x = torch.rand(2, 3, 128, 128)
+    with torch.inference_mode():
+        ref, out = net(x).flatten(), q(x.contiguous(memory_format=torch.channels_last)).flatten()
+        again = quantized(net, path)(x).flatten()
+    assert torch.equal(out, again)  # the ranges file alone fixes the int8 network
+    assert torch.corrcoef(torch.stack([ref, out]))[0, 1] > 0.95
+    from rvc.perception.weights import WeightsError
+
+    retrained = _with_trained_norms(TipNet())
+    retrained.head.bias.data += 0.1
+    with pytest.raises(WeightsError, match="calibrated for other weights"):
+        quantized(retrained, path)
+
+
+def test_int8_ranges_that_do_not_fit_or_are_damaged_are_clear_errors(tmp_path):
+    from rvc.perception.int8 import int8_supported, quantized, save_ranges
+    from rvc.perception.weights import WeightsError
+
+    if not int8_supported():
+        pytest.skip("this PyTorch build has no x86 quantised kernels")
+    net = TipNet().eval()
+    wrong = tmp_path / "wrong.int8.pt"
+    save_ranges({"activation_post_process_0.min_val": torch.zeros(())}, wrong)
+    with pytest.raises(WeightsError, match="does not fit TipNet"):
+        quantized(net, wrong)
+    bad = tmp_path / "bad.int8.pt"
+    bad.write_bytes(b"not a ranges file")
+    with pytest.raises(WeightsError, match="corrupt"):
+        quantized(net, bad)
+    with pytest.raises(WeightsError, match="not found"):
+        quantized(net, tmp_path / "missing.int8.pt")
+
+
+def test_tip_detector_is_float_unless_asked_and_int8_needs_its_ranges(tmp_path):
+    from rvc.perception.int8 import int8_supported
+    from rvc.perception.tip_detector import TipDetector
+    from rvc.perception.weights import WeightsError, save_weights
+
+    weights = tmp_path / "tip.pt"
+    save_weights(TipNet(), weights)
+    assert TipDetector(weights).precision in ("bfloat16", "float32")
+    if int8_supported():
+        with pytest.raises(WeightsError, match="not found"):
+            TipDetector(weights, int8=True)

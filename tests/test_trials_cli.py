@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from rvc.cli import main
+from rvc.config import load_scenario
 from rvc.trials.campaign import summarize
 
 DESIGN_KEYS = {"n_trials", "n_success", "double_punctures", "aborted", "xy_error_um", "rcm_error_um", "duration_s",
@@ -59,3 +60,24 @@ def test_the_simulated_click_takes_a_vein_within_60_degrees_when_none_runs_withi
     assert target.shape == (3,) and goal.shape == (2,)
     with pytest.raises(RuntimeError, match="no vein in view runs along the needle"):
         simulated_click(world, np.random.default_rng(0), (0.7,))
+
+
+@pytest.mark.slow
+def test_procedure_frames_are_labelled_with_the_true_tip(tmp_path):
+    import json
+
+    import cv2
+
+    from rvc.sim.oracles import OracleContactDetector, OraclePunctureDetector, OracleTipDetector
+    from rvc.trials.procedure_frames import write_procedure_tip_set
+
+    def oracles(w):
+        return OracleTipDetector(w), OracleContactDetector(w), OraclePunctureDetector(w)
+
+    out = write_procedure_tip_set(load_scenario(None), tmp_path / "p", eyes=1, per_eye=1, every=4, detectors=oracles)
+    rows = [json.loads(x) for x in (out / "labels.jsonl").read_text().splitlines()]
+    assert len(rows) > 20  # every 4th frame of a whole procedure (the oracle tracker never misses)
+    assert all(r["tracker_miss_px"] is not None and r["tracker_miss_px"] < 1.0 for r in rows)
+    assert {r["phase"] for r in rows} >= {"align", "lower"}
+    image = cv2.imread(str(out / rows[0]["file"]))
+    assert image.shape == (480, 640, 3)

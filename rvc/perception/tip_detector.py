@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rvc.perception.tip_net import TipNet, decode, for_inference, image_tensor
+from rvc.perception.int8 import int8_supported, quantized, ranges_path
+from rvc.perception.tip_net import TipNet, bf16_supported, decode, for_inference, image_tensor
 from rvc.perception.weights import load_weights
 from rvc.types import Frame, TipEstimate
 
@@ -22,13 +23,24 @@ DEFAULT_WEIGHTS = Path(__file__).resolve().parents[2] / "models" / "tip_net.pt"
 class TipDetector:
     """``roi_px``: side of the tracking crop; 128 keeps the held-out tracking accuracy of 160 (median
     2.35 vs 2.27 px, p95 59 vs 66 px on 300 images tracked from guesses up to 40 px off) at 0.7 of
-    its cost, which the 33 ms frame budget needs (issue 3, part 6)."""
+    its cost, which the 33 ms frame budget needs (issue 3, part 6).  ``int8``: run the network
+    quantised with the ranges file beside the weights (:mod:`rvc.perception.int8`), about half
+    the time of bfloat16; otherwise the float network (``bf16``: see
+    :func:`~rvc.perception.tip_net.for_inference`)."""
 
     def __init__(self, weights: Path | None = None, roi_px: int = 128, reacquire_below: float = 0.25,
-                 bf16: bool | None = None):
+                 bf16: bool | None = None, int8: bool = False):
         if roi_px % 32:
             raise ValueError(f"roi_px must be a multiple of 32, got {roi_px}")
-        self.net = for_inference(load_weights(TipNet(), weights or DEFAULT_WEIGHTS), bf16)
+        weights = Path(weights or DEFAULT_WEIGHTS)
+        net = load_weights(TipNet(), weights)
+        if int8:
+            if not int8_supported():
+                raise RuntimeError("this PyTorch build has no x86 int8 kernels: run the tip network in float")
+            self.net, self.precision = quantized(net, ranges_path(weights)), "int8"
+        else:
+            use_bf16 = bf16_supported() if bf16 is None else bf16
+            self.net, self.precision = for_inference(net, use_bf16), "bfloat16" if use_bf16 else "float32"
         self.roi_px = roi_px
         self.reacquire_below = reacquire_below
         self.last: TipEstimate | None = None

@@ -14,18 +14,22 @@ class WeightsError(RuntimeError):
     pass
 
 
-def save_weights(net: nn.Module, path: Path) -> None:
-    """State dict in half precision (the card records the format)."""
+def save_tensors(tensors: dict[str, torch.Tensor], path: Path) -> None:
+    """A dict of tensors, written atomically (a reader never sees half a file)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    state = {k: (v.half() if v.is_floating_point() else v) for k, v in net.state_dict().items()}
     tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(state, tmp)
+    torch.save(tensors, tmp)
     tmp.replace(path)
 
 
-def load_weights(net: nn.Module, path: Path) -> nn.Module:
-    """Load ``path`` into ``net`` (same architecture) and put it in eval mode."""
+def save_weights(net: nn.Module, path: Path) -> None:
+    """State dict in half precision (the card records the format)."""
+    save_tensors({k: (v.half() if v.is_floating_point() else v) for k, v in net.state_dict().items()}, path)
+
+
+def load_tensors(path: Path) -> dict[str, torch.Tensor]:
+    """The dict of tensors in ``path``, loaded without running any pickled code."""
     path = Path(path)
     if not path.is_file():
         raise WeightsError(f"weights file not found: {path} (train it with `rvc train`)")
@@ -33,15 +37,21 @@ def load_weights(net: nn.Module, path: Path) -> nn.Module:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - torch raises many kinds for a damaged file
         raise WeightsError(f"weights file {path} is corrupt or not a weights file: {e}") from None
-    if not isinstance(state, dict):
-        raise WeightsError(f"weights file {path} does not hold a state dict")
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise WeightsError(f"weights file {path} does not hold a state dict of tensors")
+    return state
+
+
+def load_weights(net: nn.Module, path: Path) -> nn.Module:
+    """Load ``path`` into ``net`` (same architecture) and put it in eval mode."""
+    state = load_tensors(path)
     ref = net.state_dict()
     missing, unexpected = sorted(set(ref) - set(state)), sorted(set(state) - set(ref))
     if missing or unexpected:
         raise WeightsError(f"weights file {path} does not fit {type(net).__name__}: "
                            f"missing {missing[:3]}, unexpected {unexpected[:3]}")
     for k, v in state.items():
-        if not isinstance(v, torch.Tensor) or v.shape != ref[k].shape:
+        if v.shape != ref[k].shape:
             raise WeightsError(f"weights file {path}: tensor {k} has the wrong shape")
     net.load_state_dict({k: v.to(ref[k].dtype) for k, v in state.items()})
     return net.eval()

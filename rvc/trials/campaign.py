@@ -12,6 +12,7 @@ the controller's estimates.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import time
 from pathlib import Path
@@ -37,14 +38,15 @@ CLICK_MIN_COS = (0.7, 0.5)  # a clicked vein runs within 45 degrees of the needl
 NO_MPC_PARAMS = dict(mpc=False, align_speed_m_s=0.25e-3, lower_speed_m_s=0.1e-3)
 
 
-def real_detectors(world: SimWorld):
-    """The shipped perception: tip network, NCC contact detector (tuned card), puncture network."""
+def real_detectors(world: SimWorld, int8: bool = False):
+    """The shipped perception: tip network (``int8``: quantised, models/tip_net.md), NCC contact detector
+    (tuned card), puncture network."""
     from rvc.perception.contact import NccContactDetector
     from rvc.perception.puncture_detector import PunctureDetector
     from rvc.perception.tip_detector import TipDetector
 
     card = json.loads((Path(__file__).resolve().parents[2] / "models" / "contact_ncc.json").read_text())
-    return (TipDetector(reacquire_below=0.05), NccContactDetector(card["gamma"], card["template_px"], card["roi_px"]), PunctureDetector())
+    return (TipDetector(reacquire_below=0.05, int8=int8), NccContactDetector(card["gamma"], card["template_px"], card["roi_px"]), PunctureDetector())
 
 
 def simulated_click(world: SimWorld, rng: np.random.Generator,
@@ -256,10 +258,12 @@ def eye_world(scenario: Scenario, eye: int) -> SimWorld:
 
 def run_eye(scenario: Scenario, eye: int, per_eye: int, mpc_from: int, detectors: Callable = real_detectors,
             params: ProcedureParams | None = None, progress: Callable[[dict], None] | None = None,
-            mode: str = "autonomous", video_dir: Path | None = None) -> list[dict]:
+            mode: str = "autonomous", video_dir: Path | None = None,
+            on_frame: Callable[[SimWorld, ProcedureLoop], None] | None = None) -> list[dict]:
     """``per_eye`` trials back to back on eye number ``eye``; trials ``>= mpc_from`` (campaign-wide index) use MPC.
     ``mode`` ``assisted`` or ``freehand``: the modelled surgeon performs them (:mod:`rvc.trials.operators`).
-    ``video_dir``: each autonomous trial's video goes to ``trial_NN.mp4`` there."""
+    ``video_dir``: each autonomous trial's video goes to ``trial_NN.mp4`` there; ``on_frame`` is called
+    after every processed frame of an autonomous trial."""
     world = eye_world(scenario, eye)
     if mode != "autonomous":
         return _run_operator_eye(world, scenario, eye, per_eye, mode, progress)
@@ -277,7 +281,8 @@ def run_eye(scenario: Scenario, eye: int, per_eye: int, mpc_from: int, detectors
         target, goal = simulated_click(world, rng)
         operator_preposition(world, target, rng, (0.4e-3, 1.0e-3) if mpc else (0.15e-3, 0.4e-3))
         video = None if video_dir is None else Path(video_dir) / f"trial_{index:02d}.mp4"
-        r = run_trial(world, loop, goal, index, target_m=target, video=video)
+        r = run_trial(world, loop, goal, index, target_m=target, video=video,
+                      on_frame=None if on_frame is None else lambda lp: on_frame(world, lp))
         results.append(r)
         if progress:
             progress(r)
@@ -347,11 +352,12 @@ def write_campaign(trials: list[dict], summary: dict, out: Path) -> None:
 
 
 def _eye_job(args):
-    scenario, eye, per_eye, mpc_from, threads, mode, video_dir = args
+    scenario, eye, per_eye, mpc_from, threads, mode, video_dir, int8 = args
     import torch
 
     torch.set_num_threads(threads)
-    return run_eye(scenario, eye, per_eye, mpc_from, progress=_print_trial, mode=mode, video_dir=video_dir)
+    return run_eye(scenario, eye, per_eye, mpc_from, functools.partial(real_detectors, int8=int8), progress=_print_trial,
+                   mode=mode, video_dir=video_dir)
 
 
 def _print_trial(r: dict) -> None:
@@ -364,21 +370,22 @@ def _print_trial(r: dict) -> None:
 
 
 def run_campaign(scenario: Scenario, eyes: int, per_eye: int, mpc: str, jobs: int, out: Path,
-                 mode: str = "autonomous") -> dict:
-    """``mpc``: ``paper`` (first half without MPC), ``all`` or ``none``; ``mode``: autonomous, assisted, freehand."""
+                 mode: str = "autonomous", int8: bool = False) -> dict:
+    """``mpc``: ``paper`` (first half without MPC), ``all`` or ``none``; ``mode``: autonomous, assisted, freehand;
+    ``int8``: the tip network quantised."""
     n = eyes * per_eye
     mpc_from = {"paper": n // 2, "all": 0, "none": n}[mpc]
     wall0 = time.perf_counter()
     video_dir = Path(out) / "recordings"
     video_dir.mkdir(parents=True, exist_ok=True)
-    jobs_args = [(scenario, e, per_eye, mpc_from, max(1, 2 // max(jobs, 1)), mode, video_dir) for e in range(eyes)]
+    jobs_args = [(scenario, e, per_eye, mpc_from, max(1, 2 // max(jobs, 1)), mode, video_dir, int8) for e in range(eyes)]
     if jobs > 1:
         import multiprocessing as mp
 
         with mp.get_context("spawn").Pool(jobs) as pool:
             per = pool.map(_eye_job, jobs_args)
     else:
-        per = [run_eye(*a[:4], progress=_print_trial, mode=mode, video_dir=video_dir) for a in jobs_args]
+        per = [_eye_job(a) for a in jobs_args]
     trials = sorted((t for eye in per for t in eye), key=lambda t: t["trial"])
     summary = summarize(trials, time.perf_counter() - wall0)
     write_campaign(trials, summary, out)

@@ -1,0 +1,103 @@
+"""Post-training int8 quantisation of the ResNet-18 networks for the CPU (issue 3, part 6:
+perception at camera rate on a CPU).
+
+Static quantisation with PyTorch's FX workflow (``torch.ao.quantization``, the x86 backend:
+per-channel int8 weights, activations calibrated by histogram).  The shipped float weights stay
+the networks; a calibration adds only each activation's measured range, taken on frames the
+simulator renders from training seeds (``rvc quantize``) and saved as a tensors-only file beside
+the weights (``models/*.int8.pt``, loaded with ``weights_only``).  A network quantised from a
+missing or damaged ranges file is a :class:`~rvc.perception.weights.WeightsError`; a detector
+without the file runs the float network instead.
+"""
+
+from __future__ import annotations
+
+import copy
+import warnings
+from collections.abc import Iterable
+from contextlib import contextmanager
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from rvc.perception.weights import WeightsError, load_tensors, save_tensors
+
+ENGINE = "x86"
+OBSERVER = "activation_post_process"
+CHECKSUM = "weights_checksum"  # of the float weights calibrated: ranges are not reused for retrained weights
+
+
+@contextmanager
+def _fx_quantization():
+    """``(get_default_qconfig_mapping, prepare_fx, convert_fx)``, quietly: PyTorch marks this
+    workflow deprecated (in favour of the separate torchao package) but ships and runs it."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        warnings.simplefilter("ignore", UserWarning)
+        from torch.ao.quantization import get_default_qconfig_mapping
+        from torch.ao.quantization.quantize_fx import convert_fx, prepare_fx
+
+        yield get_default_qconfig_mapping, prepare_fx, convert_fx
+
+
+def int8_supported() -> bool:
+    """Whether this PyTorch build has the FX workflow and the x86 quantised kernels."""
+    try:
+        with _fx_quantization():
+            pass
+    except ImportError:
+        return False
+    return ENGINE in torch.backends.quantized.supported_engines
+
+
+def ranges_path(weights: Path) -> Path:
+    """Where the activation ranges of ``weights`` live: ``tip_net.pt`` -> ``tip_net.int8.pt``."""
+    weights = Path(weights)
+    return weights.with_name(weights.stem + ".int8.pt")
+
+
+def _prepared(net: nn.Module) -> nn.Module:
+    torch.backends.quantized.engine = ENGINE
+    with _fx_quantization() as (qconfig_mapping, prepare_fx, _):
+        return prepare_fx(copy.deepcopy(net).eval(), qconfig_mapping(ENGINE), example_inputs=(torch.zeros(1, 3, 64, 64),))
+
+
+@torch.inference_mode()
+def calibrate(net: nn.Module, inputs: Iterable[torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The activation ranges (observer state) of ``net`` over ``inputs`` (float RGB in [0, 1])."""
+    prepared = _prepared(net)
+    n = 0
+    for x in inputs:
+        prepared(x)
+        n += 1
+    if n == 0:
+        raise ValueError("calibration needs at least one input")
+    return {**{k: v.clone() for k, v in prepared.state_dict().items() if OBSERVER in k}, CHECKSUM: _checksum(net)}
+
+
+def _checksum(net: nn.Module) -> torch.Tensor:
+    """A fingerprint of the float weights (float64 sums of their values and magnitudes)."""
+    vals = [v.double() for v in net.state_dict().values() if v.is_floating_point()]
+    return torch.stack([sum(v.sum() for v in vals), sum(v.abs().sum() for v in vals)])
+
+
+def save_ranges(ranges: dict[str, torch.Tensor], path: Path) -> None:
+    save_tensors(ranges, path)
+
+
+def quantized(net: nn.Module, ranges_file: Path) -> nn.Module:
+    """``net`` quantised to int8 with the activation ranges in ``ranges_file``."""
+    prepared = _prepared(net)
+    want = {k for k in prepared.state_dict() if OBSERVER in k}
+    ranges = load_tensors(ranges_file)
+    checksum = ranges.pop(CHECKSUM, None)
+    if set(ranges) != want:
+        raise WeightsError(f"int8 ranges file {ranges_file} does not fit {type(net).__name__}: "
+                           f"{len(set(ranges) & want)} of {len(want)} observers match (rerun `rvc quantize`)")
+    if checksum is None or not torch.allclose(checksum, _checksum(net), rtol=1e-9, atol=0.0):
+        raise WeightsError(f"int8 ranges file {ranges_file} was calibrated for other weights than these "
+                           f"{type(net).__name__} ones (retrained?): rerun `rvc quantize`")
+    prepared.load_state_dict(ranges, strict=False)
+    with _fx_quantization() as (_, _, convert_fx):
+        return convert_fx(prepared)
