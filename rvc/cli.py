@@ -442,6 +442,7 @@ def _quantize(args) -> int:
     net = load_weights(TipNet(), weights)
     rng = np.random.default_rng(args.start)
     roi = 128
+    show = _progress("calibration frames")
 
     def inputs():
         samples = tip_samples(load_scenario(args.scenario), args.n, TRAIN_SEEDS, start=args.start,
@@ -452,7 +453,7 @@ def _quantize(args) -> int:
             yield image_tensor(image[y0:y0 + roi, x0:x0 + roi])
             if k % 5 == 0:
                 yield image_tensor(image)
-            _progress("calibration frames")(k + 1, args.n)
+            show(k + 1, args.n)
 
     out = ranges_path(weights) if args.out is None else Path(args.out)
     save_ranges(calibrate(net, inputs()), out)

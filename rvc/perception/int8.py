@@ -5,9 +5,9 @@ Static quantisation with PyTorch's FX workflow (``torch.ao.quantization``, the x
 per-channel int8 weights, activations calibrated by histogram).  The shipped float weights stay
 the networks; a calibration adds only each activation's measured range, taken on frames the
 simulator renders from training seeds (``rvc quantize``) and saved as a tensors-only file beside
-the weights (``models/*.int8.pt``, loaded with ``weights_only``).  A network quantised from a
-missing or damaged ranges file is a :class:`~rvc.perception.weights.WeightsError`; a detector
-without the file runs the float network instead.
+the weights (``models/*.int8.pt``, loaded with ``weights_only``).  Opt-in (``--int8``): a
+missing, damaged or stale ranges file is a :class:`~rvc.perception.weights.WeightsError` that
+says to rerun ``rvc quantize``.
 """
 
 from __future__ import annotations
@@ -90,6 +90,8 @@ def quantized(net: nn.Module, ranges_file: Path) -> nn.Module:
     """``net`` quantised to int8 with the activation ranges in ``ranges_file``."""
     prepared = _prepared(net)
     want = {k for k in prepared.state_dict() if OBSERVER in k}
+    if not Path(ranges_file).is_file():
+        raise WeightsError(f"int8 ranges file not found: {ranges_file} (calibrate it with `rvc quantize`)")
     ranges = load_tensors(ranges_file)
     checksum = ranges.pop(CHECKSUM, None)
     if set(ranges) != want:
