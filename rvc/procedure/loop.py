@@ -30,11 +30,13 @@ import numpy as np
 from rvc.control.rcm_trajectory import RcmTrajectoryOptimizer, Trajectory, rcm_error_m, rcm_goal_rotation
 from rvc.control.tracker import TrajectoryTracker
 from rvc.interfaces import ContactDetector, Microscope, PunctureDetector, Robot, TipDetector
+from rvc.perception.glare import glare_over
 from rvc.perception.retina_motion import RetinaMotion
 from rvc.perception.tip_motion import CONTACT_WINDOW_M, TipRetreat, UnexplainedTipMotion
 from rvc.procedure import navigation as nav
 from rvc.procedure.safety import SafetyLimits, SafetyMonitor
 from rvc.robot.kinematics import SherKinematics
+from rvc.types import TipEstimate
 
 DONE_TOL_M = 3e-6  # the waypoint is reached when the tip is this close and at rest
 REST_SPEED_M_S = 30e-6
@@ -243,13 +245,18 @@ class ProcedureLoop:
     def _process(self, frame, js, request: str | None) -> dict:
         p = self.params
         tip = self.tip_detector.detect(frame)
+        around = (self._last_tip.u, self._last_tip.v) if self._last_tip is not None else (tip.u, tip.v)
+        glare = glare_over(frame.image, around)
+        if glare:  # the tip is unseen under glare whatever the network says, and the puncture cues are blind
+            tip = TipEstimate(tip.u, tip.v, 0.0, tip.t)
         if tip.confidence >= p.min_tip_confidence:
             self._last_tip = tip
         crop_px = (self._last_tip.u, self._last_tip.v) if self._last_tip is not None else (tip.u, tip.v)
         phase = self.state.phase
+        inserting = phase is nav.Phase.INSERT and not glare
         self._ncc = self.contact_detector.update(frame.image, crop_px) if (
             self.state.contact_armed and phase in (nav.Phase.ALIGN, nav.Phase.LOWER)) else None
-        self._puncture = self.puncture_detector.update(frame, crop_px) if phase is nav.Phase.INSERT else None
+        self._puncture = self.puncture_detector.update(frame, crop_px) if inserting else None
         self._track_retina(frame, request)
         q_frame = self._q_at(frame.t)
         pose_frame = self.kin.tip_pose(q_frame)
@@ -257,7 +264,7 @@ class ProcedureLoop:
                                                  self.state.lower_start_z - pose_frame.translation[2]) if (
             self.state.contact_armed and phase is nav.Phase.LOWER) else None
         self._retreat = self.retreat_detector.update(tip, pose_frame.translation, pose_frame.rotation[:, 2],
-                                                     self.state.servo.J) if phase is nav.Phase.INSERT else None
+                                                     self.state.servo.J) if inserting else None
         obs = nav.Observation(
             t=frame.t, tip_xyz=pose_frame.translation.copy(), tip_axis=pose_frame.rotation[:, 2].copy(), tip=tip,
             contact=bool(self._ncc is not None and self._ncc.contact),
