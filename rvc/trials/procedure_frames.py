@@ -36,7 +36,8 @@ def write_procedure_tip_set(scenario: Scenario, out: Path, eyes: int, per_eye: i
             frame, rec = lp.last_frame, lp.records[-1] if lp.records else None
             if frame is None or rec is None or rec["t"] != frame.t:
                 return
-            u, v = world.truth_at(frame.t).tip_px
+            truth = world.truth_at(frame.t)
+            u, v = truth.tip_px
             if not (EDGE_PX <= u < 640 - EDGE_PX and EDGE_PX <= v < 480 - EDGE_PX):
                 return
             est = rec["tip_px"]
@@ -46,7 +47,7 @@ def write_procedure_tip_set(scenario: Scenario, out: Path, eyes: int, per_eye: i
                 return
             name = f"img_{kept[0]:05d}.png"
             cv2.imwrite(str(out / name), cv2.cvtColor(frame.image, cv2.COLOR_RGB2BGR))
-            tip = world.truth_at(frame.t).tip_m
+            tip = truth.tip_m
             f.write(json.dumps({"file": name, "u": float(u), "v": float(v), "world_seed": world.scenario.seed,
                                 "phase": rec["phase"], "tracker_miss_px": None if np.isinf(miss) else miss,
                                 "height_um": float(tip[2] - world.eye.surface_z(tip[:2])) * 1e6}) + "\n")
