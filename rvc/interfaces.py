@@ -62,4 +62,5 @@ class PunctureDetector(Protocol):
     def update(self, frame: Frame, tip_px) -> object:
         """A reading with ``probability`` (None between network steps) and ``punctured``."""
 
-    def reset(self) -> None: ...
+    def reset(self, insert_speed_m_s: float | None = None) -> None:
+        """A new insertion starts, at this speed along the needle."""

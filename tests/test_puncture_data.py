@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from rvc.config import load_scenario
-from rvc.perception.puncture_detector import PunctureDetector
+from rvc.perception.puncture_detector import PunctureDetector, step_period_s
 from rvc.perception.puncture_eval import first_trigger
 from rvc.perception.puncture_net import CROP, HORIZON, NETWORK_HZ, PunctureNet, crop_around
 from rvc.perception.puncture_train import (PunctureEvent, load_puncture_set, sample_clip, train_puncture,
@@ -132,6 +132,19 @@ def test_detector_steps_at_7hz_and_reset_forgets(weights):
     assert det.update(Frame(images[0], 1.2), (320, 240)).probability != pytest.approx(first, abs=1e-7)  # state carried
     det.reset()
     assert det.update(Frame(images[0], 2.0), (320, 240)).probability == pytest.approx(first, abs=1e-6)
+
+
+def test_a_slow_insertion_is_stepped_as_slowly_as_the_training_saw_it(weights):
+    """Each network step sees at least the travel it saw in training (0.05 mm/s at 7 Hz)."""
+    assert step_period_s(None) == step_period_s(0.05e-3) == step_period_s(0.2e-3) == pytest.approx(1 / NETWORK_HZ)
+    assert step_period_s(0.025e-3) == pytest.approx(2 / NETWORK_HZ)
+    with pytest.raises(ValueError, match="insertion speed"):
+        step_period_s(0.0)
+    det = PunctureDetector(weights)
+    det.reset(0.025e-3)
+    img = np.zeros((480, 640, 3), np.uint8)
+    stepped = [k for k in range(31) if det.update(Frame(img, k / 30.0), (320, 240)).stepped]
+    assert stepped == [0, 9, 18, 26]  # 3.5 Hz from 30 Hz
 
 
 def test_detector_probability_is_the_networks_on_the_tip_crop(weights):

@@ -79,16 +79,18 @@ AXIS = np.array([np.cos(np.radians(30)), 0.0, -np.sin(np.radians(30))])  # inser
 STEP = 0.05e-3 / 30 * AXIS  # 0.05 mm/s at 30 Hz
 
 
-def _insert(det, n, retreat_at=None, retreat_px=10.0, back_after=None, lag=0.0, noise=0.5, seed=0):
+def _insert(det, n, retreat_at=None, retreat_px=10.0, back_after=None, lag=0.0, noise=0.5, seed=0, spikes=()):
     """Frames of an insertion along AXIS; from frame ``retreat_at`` the estimate sits ``retreat_px``
-    behind the tip (until ``back_after``); ``lag`` px per frame of tip falling behind the robot (tenting)."""
+    behind the tip (until ``back_after``; a sequence: px behind on each frame from ``retreat_at``);
+    ``lag`` px per frame of tip falling behind the robot (tenting); on frames ``spikes`` the estimate
+    is back where the tip is."""
     rng = np.random.default_rng(seed)
     xyz, out = np.array([0.0, 0.0, -1e-3]), []
     for i in range(n):
         xyz = xyz + STEP
         u = 320.0 + J[0, 0] * xyz[0] - lag * i + rng.normal(0, noise)
-        if retreat_at is not None and retreat_at <= i < (back_after if back_after is not None else n):
-            u -= retreat_px
+        if retreat_at is not None and retreat_at <= i < (back_after if back_after is not None else n) and i not in spikes:
+            u -= retreat_px[min(i - retreat_at, len(retreat_px) - 1)] if np.ndim(retreat_px) else retreat_px
         out.append(det.update(TipEstimate(u, 240.0 + rng.normal(0, noise), 0.8, i / 30), xyz, AXIS, J))
     return out
 
@@ -105,6 +107,17 @@ def test_retreat_fires_within_a_few_frames_of_the_tip_vanishing():
     assert readings[first].retreat_px == pytest.approx(10.0, abs=2.0)
 
 
+def test_retreat_that_builds_over_frames_or_flickers_is_still_caught_promptly():
+    """The recorded punctures: the estimate often falls back over two or three frames (3, 5, 8 px) and
+    flickers back to the tip now and then; the delayed reference and the 3-of-4 rule see both."""
+    building = _insert(TipRetreat(), 90, retreat_at=50, retreat_px=[3.0, 5.0, 8.0, 10.0])
+    assert 51 <= next(i for i, r in enumerate(building) if r.fired) <= 54
+    flicker = _insert(TipRetreat(), 90, retreat_at=50, spikes=(51, 54))
+    assert 50 <= next(i for i, r in enumerate(flicker) if r.fired) <= 53
+    in_a_row = _insert(TipRetreat(consecutive=3, window=3, gap=0), 90, retreat_at=50, spikes=(51, 54))
+    assert next(i for i, r in enumerate(in_a_row) if r.fired) >= 56  # the earlier rule: each flicker restarts it
+
+
 def test_retreat_ignores_a_two_frame_glitch_and_doubtful_frames():
     assert not any(r.fired for r in _insert(TipRetreat(), 90, retreat_at=50, back_after=52))
     det = TipRetreat()
@@ -116,3 +129,7 @@ def test_retreat_rejects_bad_parameters():
         TipRetreat(threshold_px=0.0)
     with pytest.raises(ValueError, match="tip-retreat"):
         TipRetreat(consecutive=0)
+    with pytest.raises(ValueError, match="tip-retreat"):
+        TipRetreat(consecutive=5, window=4)
+    with pytest.raises(ValueError, match="tip-retreat"):
+        TipRetreat(gap=-1)

@@ -3,7 +3,11 @@
 Activated once the needle touches the vein, the detector is fed every camera
 frame with the tip pixel the tip detector found.  It keeps its own 7 Hz
 schedule from the frame timestamps (a step on the first frame at or after each
-tick of a 7 Hz grid, as the network was trained), crops 224 x 224 around the
+tick of a 7 Hz grid, as the network was trained), slowed for an insertion
+slower than the slowest the network was trained on (0.05 mm/s, models/puncture_net.md)
+so that each step still sees as much travel as in training: at 0.025 mm/s the network
+fired before the puncture in 19 of 48 campaign insertions at 7 Hz (out/trials_s42_slow;
+on slow held-out events, 10 of 25: models/puncture_net.md).  It crops 224 x 224 around the
 tip (kept inside the image) and steps the recurrent network with its hidden
 state carried over.  A puncture is reported once the probability reaches
 ``threshold`` on ``consecutive`` network steps in a row (defaults 0.7 on 1
@@ -27,6 +31,17 @@ from rvc.types import Frame
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[2] / "models" / "puncture_net.pt"
 PERIOD_S = 1.0 / NETWORK_HZ
+SLOWEST_TRAINED_SPEED_M_S = 0.05e-3  # the training events' insertion speeds: 0.05-0.3 mm/s
+
+
+def step_period_s(insert_speed_m_s: float | None) -> float:
+    """Seconds between network steps for an insertion at ``insert_speed_m_s`` along the needle
+    (None: unknown, the training rate)."""
+    if insert_speed_m_s is None:
+        return PERIOD_S
+    if not (np.isfinite(insert_speed_m_s) and insert_speed_m_s > 0):
+        raise ValueError(f"insertion speed must be positive, got {insert_speed_m_s!r}")
+    return PERIOD_S * max(1.0, SLOWEST_TRAINED_SPEED_M_S / insert_speed_m_s)
 
 
 @dataclass(frozen=True)
@@ -47,8 +62,10 @@ class PunctureDetector:
         self.threshold, self.consecutive = threshold, consecutive
         self.reset()
 
-    def reset(self) -> None:
-        """Forget the sequence: call when the insertion (contact) starts."""
+    def reset(self, insert_speed_m_s: float | None = None) -> None:
+        """Forget the sequence: call when the insertion (contact) starts, with its speed along the
+        needle (:func:`step_period_s`)."""
+        self.period_s = step_period_s(insert_speed_m_s)
         self._hidden: torch.Tensor | None = None
         self._due: float | None = None
         self._last_t: float | None = None
@@ -74,7 +91,7 @@ class PunctureDetector:
             self._due = frame.t
         elif frame.t < self._due - 1e-6:
             return PunctureReading(self._probability, self._punctured, False)
-        self._due += PERIOD_S * (np.floor((frame.t - self._due + 1e-6) / PERIOD_S) + 1)  # next tick after t
+        self._due += self.period_s * (np.floor((frame.t - self._due + 1e-6) / self.period_s) + 1)  # next tick after t
         crop = crop_around(image, (u, v))
         x = torch.from_numpy(np.ascontiguousarray(crop)).permute(2, 0, 1)[None].float() / 255.0
         p, self._hidden = self.net.step(x, self._hidden)

@@ -69,7 +69,7 @@ def evaluate_puncture(detector: PunctureDetector, sequences) -> dict:
     and sweep threshold / consecutive steps over the recorded probabilities."""
     rows, sweep_rows = [], {(th, c): [] for th in SWEEP_THRESHOLDS for c in SWEEP_CONSECUTIVE}
     for seq in sequences:
-        detector.reset()
+        detector.reset(seq.speed)
         times = np.array([f.t for f in seq.frames])
         hit, stepped, probs = None, [], []
         for k in range(seq.insert_index, len(seq.frames)):
@@ -124,7 +124,7 @@ def evaluate_puncture_set(detector: PunctureDetector, folder) -> dict:
             first, speed, dz = int(d["insert_index"]), float(d["speed"]), abs(float(d["direction"][2]))
             release = float(d["release_s"])
         speeds.append(speed * 1e3)
-        detector.reset()
+        detector.reset(speed)
         frame = np.zeros((480, 640, 3), np.uint8)
         hit, stepped, probs = None, [], []
         for k in range(first, len(t)):

@@ -91,38 +91,49 @@ class RetreatReading:
 
 class TipRetreat:
     """The puncture cue of the module docstring: the newest estimate against the median of the
-    ``k`` confident frames before it, along the needle's image direction ``J @ axis_xy``;
-    fires when it is ``threshold_px`` or more behind on ``consecutive`` frames in a row.
-    Frames of a run are kept out of the reference, so a slow retreat cannot drag it along.
+    ``k`` confident frames that end ``gap`` frames before it (so that a retreat spread over a few
+    frames still stands out against where the tip was before it), along the needle's image
+    direction ``J @ axis_xy``; fires when ``consecutive`` of the last ``window`` readings are
+    ``threshold_px`` or more behind.  Frames at or over the threshold are kept out of the
+    reference, so a slow retreat cannot drag it along.
 
-    Threshold and run (4 px, 3 frames) from a replay of the insertions recorded in the
-    session 4-5 campaigns (script, not a command): 37 of 48 punctures caught, 0.07 s median
-    after the wall gave, 4 before it, and 1 of 16 insertions that never punctured."""
+    Parameters (4 px, k 5, gap 1, 3 of 4) from a replay of the 177 insertions recorded in the five
+    session-10 campaigns (throwaway script, not a command): of 151 that punctured, 131 caught
+    within the recorded frames (the earlier rule, reference right before and 3 in a row: 128),
+    none before the true puncture, 2 frames median delay; 3 of the 26 that never punctured
+    fired (the earlier rule: 3).
+    """
 
-    def __init__(self, threshold_px: float = 4.0, k: int = 5, consecutive: int = 3, min_confidence: float = 0.1):
-        if threshold_px <= 0 or k < 1 or consecutive < 1 or not 0 <= min_confidence < 1:
+    def __init__(self, threshold_px: float = 4.0, k: int = 5, consecutive: int = 3, window: int = 4, gap: int = 1,
+                 min_confidence: float = 0.1):
+        if (threshold_px <= 0 or k < 1 or not 1 <= consecutive <= window or gap < 0
+                or not 0 <= min_confidence < 1):
             raise ValueError(f"bad tip-retreat parameters: threshold_px={threshold_px}, k={k}, "
-                             f"consecutive={consecutive}, min_confidence={min_confidence}")
-        self.threshold_px, self.k, self.consecutive, self.min_confidence = threshold_px, k, consecutive, min_confidence
+                             f"consecutive={consecutive}, window={window}, gap={gap}, min_confidence={min_confidence}")
+        self.threshold_px, self.k, self.consecutive, self.window = threshold_px, k, consecutive, window
+        self.gap, self.min_confidence = gap, min_confidence
         self.reset()
 
     def reset(self) -> None:
-        self._frames: deque = deque(maxlen=self.k)  # (tip px, robot xyz) of the reference frames
-        self._run = 0
+        self._frames: deque = deque(maxlen=self.k + self.gap)  # (tip px, robot xyz) of confident frames
+        self._hits: deque = deque(maxlen=self.window)  # the last readings: at or over the threshold?
 
     def update(self, tip: TipEstimate | None, tip_xyz, axis, J: np.ndarray) -> RetreatReading:
         """Add a frame: ``tip_xyz`` the kinematic tip and ``axis`` the tool axis (robot frame; the
         insertion moves the tip along +axis), ``J`` px per m of robot XY."""
+        fired = sum(self._hits) >= self.consecutive
         if tip is None or tip.confidence < self.min_confidence:
-            return RetreatReading(None, self._run >= self.consecutive)
+            return RetreatReading(None, fired)
         frame = (np.array([tip.u, tip.v]), np.asarray(tip_xyz, float).copy())
-        if len(self._frames) < self.k:
+        reference = list(self._frames)[:self.k]
+        if len(self._frames) < self.k + self.gap:
             self._frames.append(frame)
             return RetreatReading(None, False)
         forward = np.asarray(J, float) @ np.asarray(axis, float)[:2]
         forward = forward / max(float(np.linalg.norm(forward)), 1e-12)
-        retreat = -float(_unexplained([frame], list(self._frames), J) @ forward)
-        self._run = self._run + 1 if retreat >= self.threshold_px else 0
-        if self._run == 0:
+        retreat = -float(_unexplained([frame], reference, J) @ forward)
+        hit = retreat >= self.threshold_px
+        self._hits.append(hit)
+        if not hit:
             self._frames.append(frame)
-        return RetreatReading(retreat, self._run >= self.consecutive)
+        return RetreatReading(retreat, sum(self._hits) >= self.consecutive)

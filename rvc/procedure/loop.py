@@ -311,7 +311,7 @@ class ProcedureLoop:
             self.contact_detector.start(frame.image, crop_px)
             self.slide_detector.reset()
         if cmd.start_puncture:
-            self.puncture_detector.reset()
+            self.puncture_detector.reset(self.params.insert_speed_m_s)
             self.retreat_detector.reset()
         if cmd.motion == "stop":
             self._stop_motion()

@@ -70,7 +70,13 @@ class ProcedureParams:
     mpc: bool = True  # re-plan every cycle (and re-target the XY servo every frame)
     align_speed_m_s: float = 0.5e-3
     lower_speed_m_s: float = 0.2e-3
-    insert_speed_m_s: float = 0.05e-3  # slow: 20-60 um lie between the puncture and the far wall, 0.4-1.2 s here
+    # slow: once the tip is in the lumen, 4-12 um more of push against the far wall puncture it; in the five
+    # session-10 campaigns at 50 um/s, 12 of the 18 double punctures came 2-4 frames after the puncture,
+    # about when the tip-retreat cue fires.  At 25 um/s (the puncture network stepped at 3.5 Hz to match,
+    # rvc.perception.puncture_detector) eight eyes gave 31 / 48 and no double puncture against 28 / 48 and 5
+    # (out/trials_s43_slow_sched against out/trials_s40_run9)
+    insert_speed_m_s: float = 0.025e-3
+    retract_speed_m_s: float = 0.15e-3
     max_align_step_m: float = 0.5e-3  # one servo waypoint at most this far
     settle_frames: int = 5  # frames whose median tip pixel judges the alignment (robust to outliers)
     contact_settle_s: float = 0.1  # pause between contact and insertion
@@ -251,7 +257,7 @@ def step(state: NavState, obs: Observation, params: ProcedureParams) -> tuple[Na
         if state.phase not in (Phase.HOLD, Phase.ABORTED):
             return dataclasses.replace(state, message="retract is for after a hold or an abort"), Command()
         wp = obs.tip_xyz - params.retract_m * obs.tip_axis
-        return _move(_enter(state, Phase.RETRACT, obs.t, "retract", message=""), wp, params.insert_speed_m_s * 3)
+        return _move(_enter(state, Phase.RETRACT, obs.t, "retract", message=""), wp, params.retract_speed_m_s)
 
     if state.phase in ACTIVE and state.phase is not Phase.RETRACT and state.started_t is not None:
         if obs.t - state.started_t > params.time_limit_s:

@@ -72,5 +72,5 @@ class OraclePunctureDetector:
         hit = self.world.truth_at(frame.t).punctured
         return OracleReading(0.0, 0.0, False, probability=float(hit), punctured=hit)
 
-    def reset(self) -> None:
+    def reset(self, insert_speed_m_s: float | None = None) -> None:
         pass
