@@ -264,3 +264,26 @@ def test_mpc_lowering_queues_the_next_step_before_the_last_ends():
     assert [c.motion for c in cmds] == ["none"] * 3  # more than eta/2 still to go
     s, c = nav.step(s, obs(0.4, xyz=(0, 0, z_wp + 10e-6), motion_done=False), params)
     assert c.motion == "move" and c.waypoint[2] == pytest.approx(z_wp - params.eta_m)
+
+
+def test_an_alignment_that_overshoots_the_goal_halves_its_steps():
+    """A Jacobian three times too small in u makes every step overshoot; each settled error that points
+    back past the goal halves the step, down to min_servo_gain, so the alignment converges."""
+    goal = np.array([320.0, 240.0])
+    s = started(tuple(goal))
+    xyz, t, gains, errors = np.array([0.0, 0.0, 1e-3]), 0.0, [], []
+    J_true = np.diag([3.0, 1.0]) * nav.BroydenJacobian.initial().J  # the estimate starts at the identity prior
+    px = goal + np.array([12.0, 0.0])
+    for _ in range(60):
+        t += 0.1
+        s, c = nav.step(s, obs(t, px=tuple(px), xyz=tuple(xyz), motion_done=True), dataclasses.replace(P, beta=1e-9))
+        if c.motion == "move" and s.phase is Phase.ALIGN:
+            px = px + J_true @ (c.waypoint[:2] - xyz[:2])
+            xyz = c.waypoint.copy()
+            gains.append(s.servo_gain)
+            errors.append(float(px[0] - goal[0]))
+        if s.phase is not Phase.ALIGN:
+            break
+    assert s.phase is Phase.LOWER  # aligned
+    assert gains[0] == 1.0 and min(gains) == P.min_servo_gain
+    assert errors[:2] == pytest.approx([-24.0, 12.0]) and abs(errors[-1]) <= P.alpha_px  # overshot, then damped

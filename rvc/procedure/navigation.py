@@ -78,6 +78,7 @@ class ProcedureParams:
     insert_speed_m_s: float = 0.025e-3
     retract_speed_m_s: float = 0.15e-3
     max_align_step_m: float = 0.5e-3  # one servo waypoint at most this far
+    min_servo_gain: float = 0.25  # overshoots halve the servo step down to this share
     settle_frames: int = 5  # frames whose median tip pixel judges the alignment (robust to outliers)
     contact_settle_s: float = 0.1  # pause between contact and insertion
     max_lowering_m: float = 3.0e-3  # no contact within this much lowering -> abort
@@ -113,6 +114,8 @@ class ProcedureParams:
             raise ValueError(f"drift_px ({self.drift_px}) must be at least alpha_px ({self.alpha_px})")
         if not 0 < self.gamma < 1 or not 0 < self.beta <= 1:
             raise ValueError(f"need 0 < gamma < 1 and 0 < beta <= 1, got gamma={self.gamma}, beta={self.beta}")
+        if self.min_servo_gain > 1:
+            raise ValueError(f"min_servo_gain must be at most 1, got {self.min_servo_gain!r}")
         if int(self.settle_frames) != self.settle_frames or int(self.n_traj) != self.n_traj:
             raise ValueError("settle_frames and n_traj must be integers")
 
@@ -166,6 +169,8 @@ class NavState:
     contact_armed: bool = False
     drift_z: float | None = None  # kinematic tip height where the last drift during the lowering was seen
     lifting: bool = False  # lifting off before a re-alignment
+    servo_gain: float = 1.0  # share of the servo step taken (halved after each overshoot of the goal)
+    settled_err: tuple[float, float] | None = None  # goal minus the settled tip pixel before the last step
     message: str = ""
     event: str | None = None  # what happened on the last step, for logs and notifications
 
@@ -201,6 +206,8 @@ def _readiness(state: NavState) -> NavState:
 
 
 def _enter(state: NavState, phase: Phase, t: float, event: str | None = None, **changes) -> NavState:
+    if phase is Phase.ALIGN:  # every alignment starts with the whole step
+        changes = {"servo_gain": 1.0, "settled_err": None, **changes}
     return dataclasses.replace(state, phase=phase, phase_t=t, event=event or phase.value, **changes)
 
 
@@ -335,12 +342,26 @@ def _align(state: NavState, obs: Observation, params: ProcedureParams):
                        contact_armed=True, lower_start_z=z0, servo=restart_reference(state.servo))
         return _move(state, obs.tip_xyz - np.array([0, 0, params.eta_m]), params.lower_speed_m_s,
                      start_contact=start_contact)
-    return _servo_move(state, obs, median, params)
+    return _servo_move(_damped(state, goal - median, params), obs, median, params)
+
+
+def _damped(state: NavState, err: np.ndarray, params: ProcedureParams) -> NavState:
+    """Halve the servo step (down to ``min_servo_gain``) when the settled error points back past the
+    goal: the last step overshot.  A Jacobian that is wrong across the motion (Broyden learns only along
+    the moves made, and the small moves near the goal teach it nothing) makes steps overshoot by the
+    same share every time, and the alignment then circles the goal until its time limit.  On 96
+    campaign trials (eight eyes of each of two scenario seeds) 66 successes and 5 double punctures
+    against 62 and 6 without it (out/trials_s45_damp, s46 against s43, s47)."""
+    gain = state.servo_gain
+    if state.settled_err is not None and float(err @ np.asarray(state.settled_err)) < 0:
+        gain = max(gain * 0.5, params.min_servo_gain)
+    return dataclasses.replace(state, servo_gain=gain, settled_err=(float(err[0]), float(err[1])))
 
 
 def _servo_move(state: NavState, obs: Observation, tip_px: np.ndarray, params: ProcedureParams):
     """XY waypoint p + [J^-1 (i_goal - i_tt), 0] (paper eq. visual_servoing)."""
-    dp = servo_step(state.servo, current_goal(state, obs), tip_px, params.servo, params.max_align_step_m)
+    dp = state.servo_gain * servo_step(state.servo, current_goal(state, obs), tip_px, params.servo,
+                                       params.max_align_step_m)
     return _move(state, obs.tip_xyz + np.array([dp[0], dp[1], 0.0]), params.align_speed_m_s)
 
 
