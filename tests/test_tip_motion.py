@@ -118,6 +118,14 @@ def test_retreat_that_builds_over_frames_or_flickers_is_still_caught_promptly():
     assert next(i for i, r in enumerate(in_a_row) if r.fired) >= 56  # the earlier rule: each flicker restarts it
 
 
+def test_a_small_retreat_that_stays_is_caught_by_the_sustained_rule():
+    """Where the tip stays half visible in the blood the estimate slips back only ~3 px and stays."""
+    readings = _insert(TipRetreat(), 90, retreat_at=50, retreat_px=3.0)
+    assert 54 <= next(i for i, r in enumerate(readings) if r.fired) <= 57
+    jump_only = TipRetreat(sustained_px=4.0, sustained_count=8, sustained_window=8)
+    assert not any(r.fired for r in _insert(jump_only, 90, retreat_at=50, retreat_px=3.0))
+
+
 def test_retreat_ignores_a_two_frame_glitch_and_doubtful_frames():
     assert not any(r.fired for r in _insert(TipRetreat(), 90, retreat_at=50, back_after=52))
     det = TipRetreat()
@@ -133,3 +141,7 @@ def test_retreat_rejects_bad_parameters():
         TipRetreat(consecutive=5, window=4)
     with pytest.raises(ValueError, match="tip-retreat"):
         TipRetreat(gap=-1)
+    with pytest.raises(ValueError, match="tip-retreat"):
+        TipRetreat(sustained_px=5.0)  # above the jump threshold
+    with pytest.raises(ValueError, match="tip-retreat"):
+        TipRetreat(sustained_count=9)

@@ -93,37 +93,52 @@ class TipRetreat:
     """The puncture cue of the module docstring: the newest estimate against the median of the
     ``k`` confident frames that end ``gap`` frames before it (so that a retreat spread over a few
     frames still stands out against where the tip was before it), along the needle's image
-    direction ``J @ axis_xy``; fires when ``consecutive`` of the last ``window`` readings are
-    ``threshold_px`` or more behind.  Frames at or over the threshold are kept out of the
-    reference, so a slow retreat cannot drag it along.
+    direction ``J @ axis_xy``.  It fires when ``consecutive`` of the last ``window`` readings are
+    ``threshold_px`` or more behind (the estimate jumps back to where the needle enters the vein),
+    or when ``sustained_count`` of the last ``sustained_window`` are ``sustained_px`` or more
+    behind (where the tip stays half visible in the blood and the estimate slips back only 2-4 px
+    and stays there).  Frames at or over ``sustained_px`` are kept out of the reference, so a slow
+    retreat cannot drag it along.
 
-    Parameters (4 px, k 5, gap 1, 3 of 4) from a replay of the 177 insertions recorded in the five
-    session-10 campaigns (throwaway script, not a command): of 151 that punctured, 131 caught
-    within the recorded frames (the earlier rule, reference right before and 3 in a row: 128),
-    none before the true puncture, 2 frames median delay; 3 of the 26 that never punctured
-    fired (the earlier rule: 3).
-    """
+    Parameters from replays of the insertions recorded in campaigns (throwaway scripts, not
+    commands).  The jump rule (4 px, k 5, gap 1, 3 of 4), on the 177 insertions of the five
+    session-10 campaigns: of 151 that punctured, 131 caught within the recorded frames (the
+    earlier rule, reference right before and 3 in a row: 128), none before the true puncture, 2
+    frames median delay.  The sustained rule (2.5 px on 5 of 8), on 377 insertions of ten
+    campaigns (sessions 10-11): caught before the far wall gave in 11 of the 26 double punctures
+    against 5 with the jump rule alone, fired before the true puncture in 4 of 318 (the jump rule
+    alone: 0) and in 5 of the 59 insertions that never punctured (3).  In campaigns on 96 trials
+    (eight eyes of each of two scenario seeds) 71 successes and 3 double punctures against 66 and 5
+    with the jump rule alone (out/trials_s48_sus, s49 against s45, s46)."""
 
     def __init__(self, threshold_px: float = 4.0, k: int = 5, consecutive: int = 3, window: int = 4, gap: int = 1,
+                 sustained_px: float = 2.5, sustained_count: int = 5, sustained_window: int = 8,
                  min_confidence: float = 0.1):
-        if (threshold_px <= 0 or k < 1 or not 1 <= consecutive <= window or gap < 0
-                or not 0 <= min_confidence < 1):
+        if (not 0 < sustained_px <= threshold_px or k < 1 or not 1 <= consecutive <= window or gap < 0
+                or not 1 <= sustained_count <= sustained_window or not 0 <= min_confidence < 1):
             raise ValueError(f"bad tip-retreat parameters: threshold_px={threshold_px}, k={k}, "
-                             f"consecutive={consecutive}, window={window}, gap={gap}, min_confidence={min_confidence}")
+                             f"consecutive={consecutive}, window={window}, gap={gap}, sustained_px={sustained_px}, "
+                             f"sustained_count={sustained_count}, sustained_window={sustained_window}, "
+                             f"min_confidence={min_confidence}")
         self.threshold_px, self.k, self.consecutive, self.window = threshold_px, k, consecutive, window
+        self.sustained_px, self.sustained_count, self.sustained_window = sustained_px, sustained_count, sustained_window
         self.gap, self.min_confidence = gap, min_confidence
         self.reset()
 
     def reset(self) -> None:
         self._frames: deque = deque(maxlen=self.k + self.gap)  # (tip px, robot xyz) of confident frames
-        self._hits: deque = deque(maxlen=self.window)  # the last readings: at or over the threshold?
+        self._readings: deque = deque(maxlen=max(self.window, self.sustained_window))  # the last retreats, px
+
+    def _fired(self) -> bool:
+        last = list(self._readings)
+        return (sum(r >= self.threshold_px for r in last[-self.window:]) >= self.consecutive
+                or sum(r >= self.sustained_px for r in last[-self.sustained_window:]) >= self.sustained_count)
 
     def update(self, tip: TipEstimate | None, tip_xyz, axis, J: np.ndarray) -> RetreatReading:
         """Add a frame: ``tip_xyz`` the kinematic tip and ``axis`` the tool axis (robot frame; the
         insertion moves the tip along +axis), ``J`` px per m of robot XY."""
-        fired = sum(self._hits) >= self.consecutive
         if tip is None or tip.confidence < self.min_confidence:
-            return RetreatReading(None, fired)
+            return RetreatReading(None, self._fired())
         frame = (np.array([tip.u, tip.v]), np.asarray(tip_xyz, float).copy())
         reference = list(self._frames)[:self.k]
         if len(self._frames) < self.k + self.gap:
@@ -132,8 +147,7 @@ class TipRetreat:
         forward = np.asarray(J, float) @ np.asarray(axis, float)[:2]
         forward = forward / max(float(np.linalg.norm(forward)), 1e-12)
         retreat = -float(_unexplained([frame], reference, J) @ forward)
-        hit = retreat >= self.threshold_px
-        self._hits.append(hit)
-        if not hit:
+        self._readings.append(retreat)
+        if retreat < self.sustained_px:
             self._frames.append(frame)
-        return RetreatReading(retreat, sum(self._hits) >= self.consecutive)
+        return RetreatReading(retreat, self._fired())
