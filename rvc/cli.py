@@ -386,7 +386,7 @@ def _eval_puncture(args) -> dict:
     z = z or {"mean": float("nan"), "max": float("nan")}
     print(f"puncture: {result['detected']}/{result['n']} detected, {result['early']} early (false detection before "
           f"the true puncture), {result['missed']} missed; delay median {d['median']:.3f} s, max {d['max']:.3f} s; "
-          f"Dz implied mean {z['mean']:.1f} um, max {z['max']:.1f} um at {INSERT_SPEED * 1e3:.1f} mm/s (paper: 11 / 26)")
+          f"Dz implied mean {z['mean']:.1f} um, max {z['max']:.1f} um at {INSERT_SPEED * 1e3:.3f} mm/s (paper: 11 / 26)")
     return result
 
 
