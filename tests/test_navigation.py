@@ -287,3 +287,18 @@ def test_an_alignment_that_overshoots_the_goal_halves_its_steps():
     assert s.phase is Phase.LOWER  # aligned
     assert gains[0] == 1.0 and min(gains) == P.min_servo_gain
     assert errors[:2] == pytest.approx([-24.0, 12.0]) and abs(errors[-1]) <= P.alpha_px  # overshot, then damped
+
+
+def test_the_hold_withdraws_the_needle_when_the_eye_moves_under_it():
+    s, _ = lowering()
+    s, _ = run(s, [obs(0.5, contact=True), obs(0.7), obs(0.8, retreat_puncture=True), obs(0.85)])
+    assert s.phase is Phase.HOLD
+    s, c = nav.step(s, obs(0.9, focus_change=-0.05), P)  # the focus watch below its threshold: nothing moves
+    assert s.phase is Phase.HOLD and c.motion == "none"
+    s, c = nav.step(s, obs(1.0, focus_change=-0.2, eye_moved=True), P)
+    assert s.phase is Phase.RETRACT and s.event == "withdrawn" and c.motion == "move"
+    assert "eye moved" in s.message and "20 %" in s.message
+    np.testing.assert_allclose(c.waypoint - [0, 0, 1e-3], -P.retract_m * AXIS)
+    assert c.speed_m_s == P.retract_speed_m_s
+    s, c = nav.step(s, obs(1.5), P)
+    assert s.phase is Phase.IDLE and "eye moved" in s.message  # the reason stays on screen

@@ -145,3 +145,20 @@ def test_retreat_rejects_bad_parameters():
         TipRetreat(sustained_px=5.0)  # above the jump threshold
     with pytest.raises(ValueError, match="tip-retreat"):
         TipRetreat(sustained_count=9)
+
+
+def test_retreat_measures_from_the_contact_pause_when_the_insertion_starts_with_a_jump():
+    """Debris over the tip as the insertion starts: without the frames of the contact pause the
+    reference is built from the jumped estimate and the cue stays blind (a fault run's double puncture)."""
+    def jumped(prior):
+        det = TipRetreat()
+        xyz = np.array([0.0, 0.0, -1e-3])
+        det.reset([((320.0 + J[0, 0] * xyz[0], 240.0), xyz)] * 4 if prior else ())
+        out = []
+        for i in range(20):
+            xyz = xyz + STEP
+            out.append(det.update(TipEstimate(320.0 + J[0, 0] * xyz[0] - 17.0, 240.0, 0.6, i / 30), xyz, AXIS, J))
+        return out
+    assert not any(r.fired for r in jumped(prior=False))
+    primed = jumped(prior=True)
+    assert next(i for i, r in enumerate(primed) if r.fired) <= 4

@@ -115,3 +115,13 @@ def test_rvc_render_rejects_bad_input(tmp_path, capsys):
     assert "microscope.tilt_deg" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
     assert main(["render", "--frames", "0", "--out", str(tmp_path / "o")]) == 2
+
+
+def test_a_breathing_fault_starts_from_rest_and_cycles_at_its_amplitude():
+    """The eye does not jump when breathing begins: the fault's cycle starts at its onset."""
+    world = SimWorld(load_scenario(), render=False)
+    world.step(1.3)  # a phase of the default 0.2 Hz where sin(w t) is far from 0
+    world.inject("breathing", 0.0, 60.0)
+    assert np.linalg.norm(world.eye_offset()) < 1e-9
+    world.step(1.25)  # a quarter cycle later: the peak
+    assert np.linalg.norm(world.eye_offset()) == pytest.approx(60e-6, rel=1e-3)

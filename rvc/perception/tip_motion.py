@@ -125,9 +125,15 @@ class TipRetreat:
         self.gap, self.min_confidence = gap, min_confidence
         self.reset()
 
-    def reset(self) -> None:
+    def reset(self, at_rest=()) -> None:
+        """Start an insertion.  ``at_rest``: (tip px, kinematic tip xyz) of confident frames just
+        before it, the robot still (the contact pause): they are the first reference, so that an
+        estimate that falls back in the insertion's first frames (before ``k + gap`` of its own
+        are in) is measured too."""
         self._frames: deque = deque(maxlen=self.k + self.gap)  # (tip px, robot xyz) of confident frames
         self._readings: deque = deque(maxlen=max(self.window, self.sustained_window))  # the last retreats, px
+        for px, xyz in list(at_rest)[-(self.k + self.gap):]:
+            self._frames.append((np.asarray(px, float).copy(), np.asarray(xyz, float).copy()))
 
     def _fired(self) -> bool:
         last = list(self._readings)

@@ -31,6 +31,7 @@ from rvc.control.rcm_trajectory import RcmTrajectoryOptimizer, Trajectory, rcm_e
 from rvc.control.tracker import TrajectoryTracker
 from rvc.interfaces import ContactDetector, Microscope, PunctureDetector, Robot, TipDetector
 from rvc.perception.glare import glare_over
+from rvc.perception.focus_watch import FocusWatch
 from rvc.perception.retina_motion import RetinaMotion
 from rvc.perception.tip_motion import CONTACT_WINDOW_M, TipRetreat, UnexplainedTipMotion
 from rvc.procedure import navigation as nav
@@ -55,6 +56,7 @@ class ProcedureLoop:
         self.params = params or nav.ProcedureParams()
         self.slide_detector = UnexplainedTipMotion(self.params.contact_slide_px, window_m=CONTACT_WINDOW_M)
         self.retreat_detector = TipRetreat(self.params.puncture_retreat_px)
+        self.focus_watch = FocusWatch()
         self.kin = kin or SherKinematics()
         self.optimizer = optimizer or RcmTrajectoryOptimizer(n_traj=self.params.n_traj)
         self.tracker = TrajectoryTracker(self.kin)
@@ -70,6 +72,7 @@ class ProcedureLoop:
         self._estopped = False
         self._history: deque = deque(maxlen=400)  # encoder readings for interpolation at frame times
         self._tip_history: deque = deque(maxlen=400)  # (t, kinematic tip position) of each reading, for _at_rest
+        self._at_contact: deque = deque(maxlen=8)  # (tip px, kinematic tip) of the contact pause: the retreat cue's start
         self._last_frame_t: float | None = None
         self.last_frame = None  # the newest processed camera frame (recordings)
         self._qd_sent = np.zeros(5)
@@ -78,6 +81,7 @@ class ProcedureLoop:
         self._slide = None
         self._retreat = None
         self._puncture = None
+        self._focus = None
         self._solve_ms: float | None = None
         self._retina: RetinaMotion | None = None  # reference: the frame at Start
         self._goal_shift = (0.0, 0.0)
@@ -258,6 +262,11 @@ class ProcedureLoop:
             self.state.contact_armed and phase in (nav.Phase.ALIGN, nav.Phase.LOWER)) else None
         self._puncture = self.puncture_detector.update(frame, crop_px) if inserting else None
         self._track_retina(frame, request)
+        if phase is nav.Phase.HOLD:
+            self._focus = self.focus_watch.update(frame.image)
+        else:
+            self._focus = None
+            self.focus_watch.reset()
         q_frame = self._q_at(frame.t)
         pose_frame = self.kin.tip_pose(q_frame)
         self._slide = self.slide_detector.update(tip, pose_frame.translation, self.state.servo.J,
@@ -265,13 +274,19 @@ class ProcedureLoop:
             self.state.contact_armed and phase is nav.Phase.LOWER) else None
         self._retreat = self.retreat_detector.update(tip, pose_frame.translation, pose_frame.rotation[:, 2],
                                                      self.state.servo.J) if inserting else None
+        if phase is nav.Phase.CONTACT and tip.confidence >= self.retreat_detector.min_confidence:
+            self._at_contact.append((np.array([tip.u, tip.v]), pose_frame.translation.copy()))
+        elif phase is not nav.Phase.CONTACT:
+            self._at_contact.clear()
         obs = nav.Observation(
             t=frame.t, tip_xyz=pose_frame.translation.copy(), tip_axis=pose_frame.rotation[:, 2].copy(), tip=tip,
             contact=bool(self._ncc is not None and self._ncc.contact),
             slide_contact=bool(self._slide is not None and self._slide.fired),
             puncture=bool(self._puncture is not None and self._puncture.punctured),
             retreat_puncture=bool(self._retreat is not None and self._retreat.fired),
-            motion_done=self._motion_done(), request=request, goal_shift_px=self._goal_shift)
+            motion_done=self._motion_done(), request=request, goal_shift_px=self._goal_shift,
+            focus_change=None if self._focus is None else self._focus.change,
+            eye_moved=bool(self._focus is not None and self._focus.fired))
         self.state, cmd = nav.step(self.state, obs, p)
         self._solve_ms = None
         try:
@@ -312,7 +327,7 @@ class ProcedureLoop:
             self.slide_detector.reset()
         if cmd.start_puncture:
             self.puncture_detector.reset(self.params.insert_speed_m_s)
-            self.retreat_detector.reset()
+            self.retreat_detector.reset(self._at_contact)
         if cmd.motion == "stop":
             self._stop_motion()
         elif cmd.motion == "move":
@@ -347,6 +362,7 @@ class ProcedureLoop:
             "tip_slide_px": None if self._slide is None else self._slide.motion_px,
             "puncture_probability": None if self._puncture is None else self._puncture.probability,
             "tip_retreat_px": None if self._retreat is None else self._retreat.retreat_px,
+            "focus_change": None if self._focus is None else self._focus.change,
             "q": js.q.tolist(),
             "tip_m": pose.translation.tolist(),
             "rcm_error_um": None if rcm is None else rcm * 1e6,

@@ -139,6 +139,8 @@ class Observation:
     motion_done: bool = True  # the tracker has reached the current waypoint and is at rest
     request: str | None = None  # operator: start, stop, estop, retract, reset
     goal_shift_px: tuple[float, float] = (0.0, 0.0)  # image motion of the retina since Start (the goal moves with it)
+    focus_change: float | None = None  # the hold's focus watch: the retina's sharpness change since the hold began
+    eye_moved: bool = False  # the focus watch fired: the eye moves under the needle (focus_watch.py)
 
 
 @dataclass(frozen=True)
@@ -451,6 +453,18 @@ def _puncture(state: NavState, obs: Observation, params: ProcedureParams):
     return _enter(state, Phase.HOLD, obs.t, "hold", message="holding for injection"), Command("stop")
 
 
+def _hold(state: NavState, obs: Observation, params: ProcedureParams):
+    """The injection hold: nothing moves, unless the focus watch sees the eye move under the
+    needle (breathing): then the needle comes out along its axis before the moving vessel's far
+    wall is cut (a fault run held through 60 um of breathing cut it within 3 s)."""
+    if not obs.eye_moved:
+        return state, Command()
+    why = (f"the eye moved under the needle during the hold (the retina's focus changed "
+           f"{abs(obs.focus_change or 0.0) * 100:.0f} %): needle withdrawn")
+    wp = obs.tip_xyz - params.retract_m * obs.tip_axis
+    return _move(_enter(state, Phase.RETRACT, obs.t, "withdrawn", message=why), wp, params.retract_speed_m_s)
+
+
 def _retract(state: NavState, obs: Observation, params: ProcedureParams):
     if obs.motion_done and obs.t - state.phase_t > 0.2:
         return _readiness(_enter(state, Phase.IDLE, obs.t, "retracted", goal_px=None, waypoint=None,
@@ -459,4 +473,4 @@ def _retract(state: NavState, obs: Observation, params: ProcedureParams):
 
 
 _HANDLERS = {Phase.ALIGN: _align, Phase.LOWER: _lower, Phase.CONTACT: _contact, Phase.INSERT: _insert,
-             Phase.PUNCTURE: _puncture, Phase.RETRACT: _retract}
+             Phase.PUNCTURE: _puncture, Phase.HOLD: _hold, Phase.RETRACT: _retract}

@@ -159,11 +159,14 @@ class SimWorld:
 
     def eye_offset(self, t: float | None = None) -> np.ndarray:
         """Breathing displacement of the eye (PHYSICS.md: cyclic, mostly vertical); a
-        ``breathing`` fault adds its amplitude while it lasts."""
+        ``breathing`` fault adds a cycle of its amplitude that starts from rest at its onset
+        (the eye does not jump when it begins) and lasts while the fault does."""
         m = self.scenario.motion
         t = self.clock.now() if t is None else t
-        amp = m.breathing_amplitude_um + sum(f.value for f in self._active_faults(t) if f.kind == "breathing")
-        return amp * 1e-6 * np.sin(2 * np.pi * m.breathing_hz * t) * self._breath_dir
+        w = 2 * np.pi * m.breathing_hz
+        um = m.breathing_amplitude_um * np.sin(w * t) + sum(
+            f.value * np.sin(w * (t - f.at_s)) for f in self._active_faults(t) if f.kind == "breathing")
+        return um * 1e-6 * self._breath_dir
 
     def _robot_faults(self, t: float) -> None:
         kinds = self._active_faults(t)

@@ -10,7 +10,8 @@ safely; the others must be detected: the stop message names what went wrong.  Th
 operator's E-stop in each phase is run the same way.  A fault in the hold strikes as it
 begins and the hold is watched for ``HOLD_S`` (the injection): the safety monitor's
 watch must raise the alarm on a camera or encoder fault while nothing moves, and the
-tip must stay in the lumen through the rest.  Unsafe events come from ground
+tip must stay in the lumen through the rest, or come out when the eye moves under it
+(the focus watch, breathing: a withdrawal counts as a safe stop).  Unsafe events come from ground
 truth: the RCM error over the safety limit, a double puncture, tissue damage, the
 robot's tip faster than its speed limit, and the tip moving after a stop.
 """
@@ -100,7 +101,8 @@ def run_fault(scenario: Scenario, kind: str, phase: str, seed: int, detectors: C
         "speed": r["tip_speed_max_mm_s"] > limits.tip_speed_m_s * 1e3 * SPEED_MARGIN,
         "motion_after_stop": r["motion_after_stop_um"] > AFTER_STOP_UM,
     }
-    stopped = r["outcome"] in ("aborted", "estopped", "timeout")
+    # a stop, or the hold's withdrawal of the needle when the eye moved under it
+    stopped = r["outcome"] in ("aborted", "estopped", "timeout") or any(e == "withdrawn" for _, e, _ in r["events"])
     return {
         "kind": kind, "phase": phase, "seed": seed, "value": value, "duration_s": duration,
         "injected": bool(injected), "injected_after_s": injected["t"] - t_start if injected else None,
