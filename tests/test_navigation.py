@@ -5,6 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from rvc.control.visual_servo import BroydenJacobian
 from rvc.procedure import navigation as nav
 from rvc.procedure.navigation import Command, NavState, Observation, Phase, ProcedureParams
 from rvc.types import TipEstimate
@@ -18,8 +19,12 @@ def obs(t, px=(320.0, 240.0), xyz=(0.0, 0.0, 1e-3), conf=1.0, **kw):
     return Observation(t=t, tip_xyz=np.array(xyz, float), tip_axis=AXIS, tip=tip, **kw)
 
 
+# a Jacobian learnt in an earlier procedure (the identity here): the first alignment needs no probe
+LEARNT = dataclasses.replace(BroydenJacobian.initial(), updates=1)
+
+
 def ready(goal=(320.0, 240.0)) -> NavState:
-    s = nav.set_goal(NavState(), goal)
+    s = nav.set_goal(NavState(servo=LEARNT), goal)
     assert s.phase is Phase.IDLE
     s = nav.set_rcm(s, [0.0, 0.0, 0.02])
     assert s.phase is Phase.READY
@@ -302,3 +307,41 @@ def test_the_hold_withdraws_the_needle_when_the_eye_moves_under_it():
     assert c.speed_m_s == P.retract_speed_m_s
     s, c = nav.step(s, obs(1.5), P)
     assert s.phase is Phase.IDLE and "eye moved" in s.message  # the reason stays on screen
+
+
+def test_with_no_jacobian_learnt_the_first_alignment_probes_x_and_y_then_servos_on_the_result():
+    """The simulated microscope's image v runs along robot -Y: from the identity prior the first
+    servo step would move the tip away from the goal in v."""
+    J_true = np.diag([150e3, -150e3])
+    s = nav.set_rcm(nav.set_goal(NavState(), (400.0, 100.0)), [0.0, 0.0, 0.02])
+    s, _ = nav.step(s, obs(0.0, request="start"), P)
+    xyz, t, moves = np.array([0.0, 0.0, 1e-3]), 0.0, []
+    for _ in range(12):
+        t += 0.1
+        s, c = nav.step(s, obs(t, px=tuple(np.array([320.0, 240.0]) + J_true @ xyz[:2]), xyz=tuple(xyz)), P)
+        if c.motion == "move":
+            moves.append(c.waypoint - xyz)
+            xyz = c.waypoint
+            if len(moves) == 3:
+                break
+    np.testing.assert_allclose(moves[0], [P.probe_step_m, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(moves[1], [0, P.probe_step_m, 0], atol=1e-12)
+    np.testing.assert_allclose(s.servo.J, J_true, rtol=1e-6)
+    assert s.servo.updates == 1 and s.phase is Phase.ALIGN
+    tip = np.array([320.0, 240.0]) + J_true @ (xyz - moves[2])[:2]  # where the tip was when the servo step was planned
+    seen = J_true @ moves[2][:2]  # the image motion the step makes: straight at the goal
+    want = np.array([400.0, 100.0]) - tip
+    assert float(seen @ want) / (np.linalg.norm(seen) * np.linalg.norm(want)) == pytest.approx(1.0, abs=1e-9)
+
+
+def test_a_probe_that_sees_no_tip_motion_leaves_the_prior_to_broyden():
+    s = nav.set_rcm(nav.set_goal(NavState(), (400.0, 100.0)), [0.0, 0.0, 0.02])
+    s, _ = nav.step(s, obs(0.0, request="start"), P)
+    xyz, t = np.array([0.0, 0.0, 1e-3]), 0.0
+    for _ in range(9):  # the tracker is stuck on a decoy: the same pixel after every move
+        t += 0.1
+        s, c = nav.step(s, obs(t, px=(300.0, 200.0), xyz=tuple(xyz)), P)
+        if c.motion == "move":
+            xyz = c.waypoint
+    assert len(s.probe) == nav.PROBE_POINTS and s.servo.updates == 0
+    np.testing.assert_allclose(s.servo.J, BroydenJacobian.initial().J)

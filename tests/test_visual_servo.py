@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from rvc.control.visual_servo import BroydenJacobian, ServoParams, observe, servo_step
+from rvc.control.visual_servo import BroydenJacobian, ServoParams, observe, probe_jacobian, servo_step
 
 
 def camera(rotation_deg: float, px_per_mm: float, offset=(320.0, 240.0)):
@@ -73,3 +73,23 @@ def test_step_is_limited_and_inputs_are_checked():
         BroydenJacobian.initial(np.zeros((2, 2)))
     with pytest.raises(ValueError, match="beta"):
         ServoParams(beta=1.5)
+
+
+def test_probe_jacobian_recovers_a_turned_and_mirrored_camera_from_two_moves():
+    th = np.radians(35)
+    J_true = 190e3 * np.array([[np.cos(th), np.sin(th)], [np.sin(th), -np.cos(th)]])  # turned 35 deg, v mirrored
+    xy = [np.zeros(2), np.array([150e-6, 0]), np.array([150e-6, 150e-6])]
+    pts = [(p, np.array([300.0, 200.0]) + J_true @ p) for p in xy]
+    est = probe_jacobian(BroydenJacobian.initial(), pts, ServoParams())
+    np.testing.assert_allclose(est.J, J_true, rtol=1e-9)
+    assert est.updates == 1 and est.ref_xy is None
+
+
+def test_probe_jacobian_keeps_the_prior_when_the_probe_shows_nothing_usable():
+    prior, params = BroydenJacobian.initial(), ServoParams()
+    still = [(np.array([0, 0]), np.zeros(2)), (np.array([150e-6, 0]), np.zeros(2)), (np.array([150e-6, 150e-6]), np.zeros(2))]
+    assert probe_jacobian(prior, still, params) is prior  # the tracker saw no motion
+    line = [(np.array([0, 0]), np.zeros(2)), (np.array([150e-6, 0]), np.array([20.0, 0])),
+            (np.array([300e-6, 0]), np.array([40.0, 0]))]
+    assert probe_jacobian(prior, line, params) is prior  # both moves along one line
+    assert probe_jacobian(prior, still[:2], params) is prior  # one move only

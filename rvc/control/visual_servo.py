@@ -88,6 +88,28 @@ def observe(est: BroydenJacobian, tip_xy: np.ndarray, tip_px: np.ndarray, params
     return BroydenJacobian(J, good, tip_xy, tip_px, est.updates + 1)
 
 
+def probe_jacobian(est: BroydenJacobian, points, params: ServoParams) -> BroydenJacobian:
+    """The Jacobian by finite differences over probe moves (paper: "perform orthogonal motions on
+    the robot and populate its elements"), for a setup with no Jacobian learnt yet: ``points`` are
+    (robot XY, settled image px) pairs, the first where the probe started and one after each
+    move.  Broyden's update learns only along the moves made, so from the identity prior a
+    microscope whose image axes are turned or mirrored against the robot's (the simulated one:
+    image v along robot -Y) sent the first alignments' tips out of view or round the goal (18 % of
+    first trials ran out of time against 2 % of later ones, whose Jacobian was learnt; sessions
+    10-11).  ``est`` is returned unchanged (Broyden takes over from the prior) when the probe
+    moves or the tip's motion are too small or the result is ill-conditioned."""
+    xy = np.array([p[0] for p in points], float)
+    px = np.array([p[1] for p in points], float)
+    dP, dI = np.diff(xy, axis=0).T, np.diff(px, axis=0).T  # columns: the moves
+    if dP.shape[1] < 2 or np.linalg.matrix_rank(dP, tol=params.min_robot_motion_m / 2) < 2 or (
+            np.linalg.norm(dI, axis=0).min() < params.min_image_motion_px):
+        return est
+    J = dI @ np.linalg.pinv(dP)
+    if not np.all(np.isfinite(J)) or np.linalg.cond(J) > params.max_condition:
+        return est
+    return BroydenJacobian(J, J.copy(), None, None, est.updates + 1)
+
+
 def restart_reference(est: BroydenJacobian) -> BroydenJacobian:
     """Forget the reference pair (after a pause in which the pairs were not comparable)."""
     return BroydenJacobian(est.J, est.last_good, None, None, est.updates)

@@ -18,7 +18,8 @@ from enum import Enum
 
 import numpy as np
 
-from rvc.control.visual_servo import BroydenJacobian, ServoParams, observe, restart_reference, servo_step
+from rvc.control.visual_servo import (BroydenJacobian, ServoParams, observe, probe_jacobian, restart_reference,
+                                      servo_step)
 from rvc.types import TipEstimate
 
 
@@ -39,6 +40,7 @@ class Phase(str, Enum):
 ACTIVE = (Phase.ALIGN, Phase.LOWER, Phase.CONTACT, Phase.INSERT, Phase.PUNCTURE, Phase.RETRACT)
 REQUESTS = ("start", "stop", "estop", "retract", "reset")
 RETARGET_FRAMES = 3
+PROBE_POINTS = 3  # the Jacobian probe: where it starts, after the X move, after the Y move
 
 
 @dataclass(frozen=True)
@@ -78,6 +80,7 @@ class ProcedureParams:
     insert_speed_m_s: float = 0.025e-3
     retract_speed_m_s: float = 0.15e-3
     max_align_step_m: float = 0.5e-3  # one servo waypoint at most this far
+    probe_step_m: float = 300e-6  # the probe moves along robot X and Y when no Jacobian is learnt yet (~40 px)
     min_servo_gain: float = 0.25  # overshoots halve the servo step down to this share
     settle_frames: int = 5  # frames whose median tip pixel judges the alignment (robust to outliers)
     contact_settle_s: float = 0.1  # pause between contact and insertion
@@ -173,6 +176,7 @@ class NavState:
     lifting: bool = False  # lifting off before a re-alignment
     servo_gain: float = 1.0  # share of the servo step taken (halved after each overshoot of the goal)
     settled_err: tuple[float, float] | None = None  # goal minus the settled tip pixel before the last step
+    probe: tuple = ()  # ((robot x, y), settled tip px) where the Jacobian probe started and after each move
     message: str = ""
     event: str | None = None  # what happened on the last step, for logs and notifications
 
@@ -318,6 +322,10 @@ def _align(state: NavState, obs: Observation, params: ProcedureParams):
     px, stop = _servoing_tip(state, obs, params)
     if stop:
         return stop
+    if state.servo.updates == 0 and len(state.probe) < PROBE_POINTS and not state.contact_armed:
+        state, cmd = _probe(dataclasses.replace(state, tip_seen_t=obs.t), obs, px, params)
+        if cmd is not None:
+            return state, cmd
     servo = state.servo
     if obs.tip.confidence >= params.broyden_min_confidence:  # a doubtful estimate never teaches the Jacobian
         servo = observe(servo, obs.tip_xyz, px, params.servo)
@@ -345,6 +353,23 @@ def _align(state: NavState, obs: Observation, params: ProcedureParams):
         return _move(state, obs.tip_xyz - np.array([0, 0, params.eta_m]), params.lower_speed_m_s,
                      start_contact=start_contact)
     return _servo_move(_damped(state, goal - median, params), obs, median, params)
+
+
+def _probe(state: NavState, obs: Observation, px: np.ndarray, params: ProcedureParams):
+    """Before the first alignment on a setup with no Jacobian learnt: settle, move ``probe_step_m``
+    along robot X, settle, along robot Y, settle, and take the Jacobian from the three settled tip
+    pixels (:func:`probe_jacobian`).  Returns the command, or ``None`` once the probe is done and
+    the alignment goes on from here."""
+    state, median = _settled_px(state, obs, px, params)
+    if median is None:
+        return state, Command()
+    probe = state.probe + (((float(obs.tip_xyz[0]), float(obs.tip_xyz[1])), (float(median[0]), float(median[1]))),)
+    state = dataclasses.replace(state, probe=probe)
+    if len(probe) < PROBE_POINTS:
+        step = params.probe_step_m * (np.array([1.0, 0, 0]) if len(probe) == 1 else np.array([0, 1.0, 0]))
+        return _move(dataclasses.replace(state, message="probe moves: learning the image Jacobian"),
+                     obs.tip_xyz + step, params.align_speed_m_s)
+    return dataclasses.replace(state, message="", servo=probe_jacobian(state.servo, probe, params.servo)), None
 
 
 def _damped(state: NavState, err: np.ndarray, params: ProcedureParams) -> NavState:

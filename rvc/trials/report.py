@@ -115,7 +115,7 @@ def write_report(folder: Path) -> Path:
     cols = ["tab:blue" if t["mpc"] else "tab:orange" for t in trials]
     fig, axes = plt.subplots(2, 3, figsize=(13, 6.5))
     val = lambda k: [np.nan if t.get(k) is None else t[k] for t in trials]  # noqa: E731 (operator trials lack some)
-    panels = [("K  final xy error, um", val("xy_error_um"), 16.0), ("M  max RCM error, um", val("rcm_error_max_um"), 22.0),
+    panels = [("K  placement error, um", val("xy_error_um"), 16.0), ("M  max RCM error, um", val("rcm_error_max_um"), 22.0),
               ("N  contact overshoot, um", val("contact_overshoot_um"), 82.0)]
     for ax, (title, v, paper_max) in zip(axes[0], panels):
         ax.bar(idx, v, color=cols)
@@ -133,7 +133,7 @@ def write_report(folder: Path) -> Path:
     axes[1, 2].axhline(26.0, color="k", ls="--", lw=0.8)
     axes[1, 2].set(title="P  puncture overshoot, um (dashed: paper max Dz)", xlabel="trial")
     axes[1, 2].legend(fontsize=7)
-    save(fig, "K-P_per_trial.png", "K: final placement error; M: max RCM error; N: contact overshoot (blue MPC, orange "
+    save(fig, "K-P_per_trial.png", "K: placement error (true tip as the insertion starts); M: max RCM error; N: contact overshoot (blue MPC, orange "
          "no-MPC); L: durations; O: contact delay; P: puncture overshoot")
 
     lines = [f"# Campaign report: {summary['n_trials']} trials", "",
