@@ -109,11 +109,13 @@ class TrialRecorder:
         self.video = None if video is None else cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 30,
                                                                 (640, 480))
         self.target_m = target_m  # the clicked vein point (eye at rest), to score the placement against
-        self.place_px = None  # the true tip as the insertion starts: where the needle was placed on the vein
-        self.place_goal_px = None  # where the clicked point was in the image then
+        self.contact_goal_px = None  # where that point was in the image at the true contact
         self.rcm_max = 0.0
-        self.contact_kin = None  # kinematic tip at the true first contact
+        # the true first contact once the lowering has begun (a graze of the tissue while the first
+        # alignment still servos is not where the needle was placed)
+        self.contact_kin = None  # kinematic tip then
         self.contact_t = None
+        self.contact_px = None  # true tip then: the placement
         self.puncture_kin = None
         self.truth_rows: list[dict] = []
         self.speed_max = 0.0  # speed of the robot's tip (true joints, no tissue) over 20 ms windows, m/s
@@ -135,12 +137,10 @@ class TrialRecorder:
             self.after_stop_max = max(self.after_stop_max, float(np.linalg.norm(p - self.stop_tip)))
         if self.loop.state.rcm_m is not None and self.loop.state.phase not in (Phase.IDLE, Phase.READY):
             self.rcm_max = max(self.rcm_max, rcm_error_m(pose.translation, pose.rotation, self.loop.state.rcm_m))
-        if self.contact_kin is None and g.contact:
-            self.contact_kin, self.contact_t = pose.translation.copy(), g.t
-        if self.place_px is None and self.loop.state.phase is Phase.INSERT:
-            self.place_px = g.tip_px.copy()
+        if self.contact_kin is None and g.contact and self.loop.state.contact_armed:
+            self.contact_kin, self.contact_t, self.contact_px = pose.translation.copy(), g.t, g.tip_px.copy()
             if self.target_m is not None:  # moved with the eye; seen by the microscope as it is now (zoomed, bumped)
-                self.place_goal_px = project(w.camera_state, (self.target_m + w.eye_offset(g.t))[None])[0]
+                self.contact_goal_px = project(w.camera_state, (self.target_m + w.eye_offset(g.t))[None])[0]
         if self.puncture_kin is None and g.punctured:
             self.puncture_kin = pose.translation.copy()
 
@@ -164,8 +164,8 @@ def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int,
     """One cannulation from the three clicks to the hold (or a safe stop), then retract.
     ``on_frame`` is called after every processed frame (the fault campaign injects from it);
     a hold is kept ``hold_s`` before scoring (the injection; the fault campaign strikes in it).
-    The placement (the true tip where the insertion starts: where the needle was put on the
-    vein; a graze of the tissue during the alignment does not count) is scored against the
+    The placement (the true tip at the first true contact once the lowering has begun: a graze
+    of the tissue while the first alignment servos does not count) is scored against the
     clicked pixel, or, given the clicked vein point ``target_m``, against where that point is
     in the image then (the eye or the microscope may have moved).  ``video``: an .mp4 of every processed frame is written there."""
     rec = TrialRecorder(world, loop, target_m, video)
@@ -207,8 +207,8 @@ def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int,
     st = loop.state
     contact_stop = _stop_time(loop, "contact")
     insert_kin = next((np.array(r["tip_m"]) for r in loop.records if r["phase"] == "insert"), None)
-    aim = np.asarray(goal_px) if rec.place_goal_px is None else rec.place_goal_px
-    xy_um = None if rec.place_px is None else float(np.linalg.norm(rec.place_px - aim) / g.px_per_mm * 1e3)
+    aim = np.asarray(goal_px) if rec.contact_goal_px is None else rec.contact_goal_px
+    xy_um = None if rec.contact_px is None else float(np.linalg.norm(rec.contact_px - aim) / g.px_per_mm * 1e3)
     d_punct = None if rec.puncture_kin is None or st.phase is not Phase.HOLD else (final_kin - rec.puncture_kin) * 1e6
     result = {
         "trial": index,

@@ -133,7 +133,7 @@ def write_report(folder: Path) -> Path:
     axes[1, 2].axhline(26.0, color="k", ls="--", lw=0.8)
     axes[1, 2].set(title="P  puncture overshoot, um (dashed: paper max Dz)", xlabel="trial")
     axes[1, 2].legend(fontsize=7)
-    save(fig, "K-P_per_trial.png", "K: placement error (true tip as the insertion starts); M: max RCM error; N: contact overshoot (blue MPC, orange "
+    save(fig, "K-P_per_trial.png", "K: placement error (true tip at the first contact of the lowering); M: max RCM error; N: contact overshoot (blue MPC, orange "
          "no-MPC); L: durations; O: contact delay; P: puncture overshoot")
 
     lines = [f"# Campaign report: {summary['n_trials']} trials", "",
