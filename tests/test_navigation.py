@@ -345,3 +345,11 @@ def test_a_probe_that_sees_no_tip_motion_leaves_the_prior_to_broyden():
             xyz = c.waypoint
     assert len(s.probe) == nav.PROBE_POINTS and s.servo.updates == 0
     np.testing.assert_allclose(s.servo.J, BroydenJacobian.initial().J)
+
+
+def test_the_insertion_withdraws_the_needle_when_the_eye_moves_under_it():
+    s, _ = lowering()
+    s, _ = run(s, [obs(0.5, contact=True), obs(0.7)])
+    assert s.phase is Phase.INSERT
+    s, c = nav.step(s, obs(0.8, focus_change=0.3, eye_moved=True, puncture=True, motion_done=False), P)
+    assert s.phase is Phase.RETRACT and "during the insertion" in s.message and c.motion == "move"

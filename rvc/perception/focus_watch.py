@@ -1,4 +1,4 @@
-"""Eye motion under a needle held in the vein, from the retina's focus (the hold's watch).
+"""Eye motion under a needle in the tissue, from the retina's focus (insertion and hold).
 
 The paper holds the needle in the vein for the injection and leaves the eye's breathing
 motion to future work (PHYSICS.md: cyclic, tens of um to about 100 um, mostly
@@ -6,11 +6,11 @@ vertical).  A monocular image barely shows vertical motion as a shift, but the
 microscope is focused on the retina with a depth of field of tens of um: when the eye
 rises or sinks the whole retina blurs or sharpens.  :class:`FocusWatch` measures the
 sharpness (variance of the Laplacian) of each tile of a grid over the frame against the
-first frames of the hold and takes the median of the ratios, so that a local change (the
+first frames of the insertion and takes the median of the ratios, so that a local change (the
 needle, glare, debris over a few tiles) does not count and a global one (focus) does.  It
 fires when the median ratio has moved ``threshold`` or more from 1 on ``consecutive``
-frames: the needle no longer sits still in the vessel and must come out before the
-vessel wall is cut.
+frames: the needle no longer moves with the vessel as planned and must come out before
+the vessel wall is cut.
 """
 
 from __future__ import annotations

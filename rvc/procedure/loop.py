@@ -262,7 +262,7 @@ class ProcedureLoop:
             self.state.contact_armed and phase in (nav.Phase.ALIGN, nav.Phase.LOWER)) else None
         self._puncture = self.puncture_detector.update(frame, crop_px) if inserting else None
         self._track_retina(frame, request)
-        if phase is nav.Phase.HOLD:
+        if phase in (nav.Phase.INSERT, nav.Phase.PUNCTURE, nav.Phase.HOLD):  # the needle in the tissue
             self._focus = self.focus_watch.update(frame.image)
         else:
             self._focus = None

@@ -142,7 +142,7 @@ class Observation:
     motion_done: bool = True  # the tracker has reached the current waypoint and is at rest
     request: str | None = None  # operator: start, stop, estop, retract, reset
     goal_shift_px: tuple[float, float] = (0.0, 0.0)  # image motion of the retina since Start (the goal moves with it)
-    focus_change: float | None = None  # the hold's focus watch: the retina's sharpness change since the hold began
+    focus_change: float | None = None  # the focus watch: the retina's sharpness change since the insertion began
     eye_moved: bool = False  # the focus watch fired: the eye moves under the needle (focus_watch.py)
 
 
@@ -454,6 +454,8 @@ def _insert(state: NavState, obs: Observation, params: ProcedureParams):
     unseen (glare, debris, blood over it) the insertion pauses where it is, resumes when the tip
     is seen again, and stops for good after ``tip_lost_s`` (in the campaigns' insertions the
     confidence never fell below the gate: an unseen tip there is a fault, not the puncture)."""
+    if obs.eye_moved:
+        return _withdraw(state, obs, params, "insertion")
     if obs.puncture or obs.retreat_puncture:
         cue = "puncture network" if obs.puncture else "tip vanished into the vein"
         return _enter(state, Phase.PUNCTURE, obs.t, "puncture", waypoint=None, message=f"puncture ({cue})"), Command("stop")
@@ -479,12 +481,15 @@ def _puncture(state: NavState, obs: Observation, params: ProcedureParams):
 
 
 def _hold(state: NavState, obs: Observation, params: ProcedureParams):
-    """The injection hold: nothing moves, unless the focus watch sees the eye move under the
-    needle (breathing): then the needle comes out along its axis before the moving vessel's far
-    wall is cut (a fault run held through 60 um of breathing cut it within 3 s)."""
-    if not obs.eye_moved:
-        return state, Command()
-    why = (f"the eye moved under the needle during the hold (the retina's focus changed "
+    """The injection hold: nothing moves, unless the focus watch sees the eye move under the needle."""
+    return _withdraw(state, obs, params, "hold") if obs.eye_moved else (state, Command())
+
+
+def _withdraw(state: NavState, obs: Observation, params: ProcedureParams, during: str):
+    """The focus watch saw the eye move under the needle in the tissue (breathing): the needle
+    comes out along its axis before the moving vessel's far wall is cut (fault runs held through
+    60 um of breathing cut it within 3 s of the hold, and while inserting)."""
+    why = (f"the eye moved under the needle during the {during} (the retina's focus changed "
            f"{abs(obs.focus_change or 0.0) * 100:.0f} %): needle withdrawn")
     wp = obs.tip_xyz - params.retract_m * obs.tip_axis
     return _move(_enter(state, Phase.RETRACT, obs.t, "withdrawn", message=why), wp, params.retract_speed_m_s)

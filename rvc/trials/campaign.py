@@ -182,7 +182,7 @@ def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int,
         world.step(dt)
         rec.tick()
 
-    done = (Phase.HOLD, Phase.ABORTED, Phase.ESTOPPED)
+    done = (Phase.HOLD, Phase.ABORTED, Phase.ESTOPPED, Phase.RETRACT)  # RETRACT: the focus watch withdrew the needle
     def frame(lp) -> bool:
         rec.frame()
         if on_frame is not None:
@@ -193,7 +193,7 @@ def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int,
     timed_out = loop.state.phase not in done
     if loop.state.phase is Phase.HOLD and hold_s > 0:
         loop.run(advance, world.clock.now, lambda lp: frame(lp) and lp.state.phase is not Phase.HOLD, hold_s)
-    if loop.state.phase is Phase.RETRACT:  # the hold's watch withdrew the needle: scored once it is out
+    if loop.state.phase is Phase.RETRACT:  # the focus watch withdrew the needle: scored once it is out
         loop.run(advance, world.clock.now, lambda lp: (frame(lp), lp.state.phase is not Phase.RETRACT)[1],
                  2 * loop.params.retract_m / loop.params.retract_speed_m_s)
     if timed_out:  # the operator stops a procedure that has not finished in the campaign's time
