@@ -484,7 +484,8 @@ ESTOP_KEY_HTML = (
     '">'
 )
 NOTIFY = {"contact": ("Contact", "blue"), "puncture": ("Puncture", "violet"), "hold": ("Hold", "green"),
-          "aborted": ("Aborted", "red"), "estop": ("E-STOP", "red"), "retracted": ("Retracted", "gray")}
+          "aborted": ("Aborted", "red"), "estop": ("E-STOP", "red"), "retracted": ("Retracted", "gray"),
+          "withdrawn": ("Needle withdrawn", "orange")}
 
 
 def _status_line(s: Snapshot) -> str:
