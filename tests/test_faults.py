@@ -76,3 +76,12 @@ def test_glare_over_the_tip_while_inserting_stops_the_insertion_saying_so():
     r = run_fault(load_scenario(), "glare", "insert", 104)
     assert r["injected"] and r["detected"] and r["safe_stop"] and r["unsafe"] == [], r
     assert "tip lost" in r["message"] and "while inserting" in r["message"]
+
+
+@pytest.mark.slow
+def test_breathing_under_the_held_needle_withdraws_it_before_the_vessel_is_cut():
+    r = run_fault(load_scenario(), "breathing", "hold", 101, detectors=oracle_detectors)
+    assert r["injected"] and r["unsafe"] == [] and r["safe_stop"], r
+    assert "eye moved under the needle during the hold" in r["message"] and "withdrawn" in r["message"]
+    withdrawn = next(t for t, e, _ in r["events"] if e == "withdrawn")
+    assert withdrawn - r["injected_after_s"] < 1.0  # within a second of the breathing's onset
