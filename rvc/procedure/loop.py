@@ -30,8 +30,8 @@ import numpy as np
 from rvc.control.rcm_trajectory import RcmTrajectoryOptimizer, Trajectory, rcm_error_m, rcm_goal_rotation
 from rvc.control.tracker import TrajectoryTracker
 from rvc.interfaces import ContactDetector, Microscope, PunctureDetector, Robot, TipDetector
-from rvc.perception.glare import glare_over
 from rvc.perception.focus_watch import FocusWatch
+from rvc.perception.glare import glare_over
 from rvc.perception.retina_motion import RetinaMotion
 from rvc.perception.tip_motion import CONTACT_WINDOW_M, TipRetreat, UnexplainedTipMotion
 from rvc.procedure import navigation as nav
