@@ -162,3 +162,13 @@ def test_retreat_measures_from_the_contact_pause_when_the_insertion_starts_with_
     assert not any(r.fired for r in jumped(prior=False))
     primed = jumped(prior=True)
     assert next(i for i, r in enumerate(primed) if r.fired) <= 4
+
+
+def test_an_estimate_that_slides_back_slowly_is_caught_against_where_the_insertion_began():
+    """Half a pixel a frame: the sliding reference follows it (the jump and sustained rules stay quiet),
+    the anchored rule fires once the estimate is 10 px behind where the insertion began."""
+    slide = [0.5 * (i + 1) for i in range(60)]
+    unanchored = TipRetreat(anchored_px=1e9)
+    assert not any(r.fired for r in _insert(unanchored, 90, retreat_at=30, retreat_px=slide, noise=0.2))
+    readings = _insert(TipRetreat(), 90, retreat_at=30, retreat_px=slide, noise=0.2)
+    assert 30 + 19 <= next(i for i, r in enumerate(readings) if r.fired) <= 30 + 23

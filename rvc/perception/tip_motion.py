@@ -97,7 +97,10 @@ class TipRetreat:
     ``threshold_px`` or more behind (the estimate jumps back to where the needle enters the vein),
     or when ``sustained_count`` of the last ``sustained_window`` are ``sustained_px`` or more
     behind (where the tip stays half visible in the blood and the estimate slips back only 2-4 px
-    and stays there).  Frames at or over ``sustained_px`` are kept out of the reference, so a slow
+    and stays there), or when ``consecutive`` of the last ``window`` lie ``anchored_px`` or more
+    behind where the insertion began (an estimate that slides back a pixel a frame, which the
+    sliding reference follows: a fault run at 175 px/mm slid 11 px in 1.3 s and the far wall
+    gave first).  Frames at or over ``sustained_px`` are kept out of the reference, so a slow
     retreat cannot drag it along.
 
     Parameters from replays of the insertions recorded in campaigns (throwaway scripts, not
@@ -107,22 +110,24 @@ class TipRetreat:
     frames median delay.  The sustained rule (2.5 px on 5 of 8), on 377 insertions of ten
     campaigns (sessions 10-11): caught before the far wall gave in 11 of the 26 double punctures
     against 5 with the jump rule alone, fired before the true puncture in 4 of 318 (the jump rule
-    alone: 0) and in 5 of the 59 insertions that never punctured (3).  In campaigns on 96 trials
+    alone: 0) and in 5 of the 59 insertions that never punctured (3).  The anchored rule (10 px,
+    3 of 4), on 712 insertions of fifteen campaigns (sessions 10-12): 4 more punctures caught
+    before the far wall gave, no more early fires (8 px: 2 more, 3 more early; 7 px: 9 more early).  In campaigns on 96 trials
     (eight eyes of each of two scenario seeds) 71 successes and 3 double punctures against 66 and 5
     with the jump rule alone (out/trials_s48_sus, s49 against s45, s46)."""
 
     def __init__(self, threshold_px: float = 4.0, k: int = 5, consecutive: int = 3, window: int = 4, gap: int = 1,
                  sustained_px: float = 2.5, sustained_count: int = 5, sustained_window: int = 8,
-                 min_confidence: float = 0.1):
-        if (not 0 < sustained_px <= threshold_px or k < 1 or not 1 <= consecutive <= window or gap < 0
+                 anchored_px: float = 10.0, min_confidence: float = 0.1):
+        if (not 0 < sustained_px <= threshold_px <= anchored_px or k < 1 or not 1 <= consecutive <= window or gap < 0
                 or not 1 <= sustained_count <= sustained_window or not 0 <= min_confidence < 1):
             raise ValueError(f"bad tip-retreat parameters: threshold_px={threshold_px}, k={k}, "
                              f"consecutive={consecutive}, window={window}, gap={gap}, sustained_px={sustained_px}, "
                              f"sustained_count={sustained_count}, sustained_window={sustained_window}, "
-                             f"min_confidence={min_confidence}")
+                             f"anchored_px={anchored_px}, min_confidence={min_confidence}")
         self.threshold_px, self.k, self.consecutive, self.window = threshold_px, k, consecutive, window
         self.sustained_px, self.sustained_count, self.sustained_window = sustained_px, sustained_count, sustained_window
-        self.gap, self.min_confidence = gap, min_confidence
+        self.gap, self.anchored_px, self.min_confidence = gap, anchored_px, min_confidence
         self.reset()
 
     def reset(self, at_rest=()) -> None:
@@ -132,13 +137,16 @@ class TipRetreat:
         are in) is measured too."""
         self._frames: deque = deque(maxlen=self.k + self.gap)  # (tip px, robot xyz) of confident frames
         self._readings: deque = deque(maxlen=max(self.window, self.sustained_window))  # the last retreats, px
+        self._anchored: deque = deque(maxlen=self.window)  # the last retreats from where the insertion began, px
         for px, xyz in list(at_rest)[-(self.k + self.gap):]:
             self._frames.append((np.asarray(px, float).copy(), np.asarray(xyz, float).copy()))
+        self._anchor = list(self._frames)[-self.k:] if len(self._frames) >= 3 else []  # where the insertion began
 
     def _fired(self) -> bool:
         last = list(self._readings)
         return (sum(r >= self.threshold_px for r in last[-self.window:]) >= self.consecutive
-                or sum(r >= self.sustained_px for r in last[-self.sustained_window:]) >= self.sustained_count)
+                or sum(r >= self.sustained_px for r in last[-self.sustained_window:]) >= self.sustained_count
+                or sum(r >= self.anchored_px for r in self._anchored) >= self.consecutive)
 
     def update(self, tip: TipEstimate | None, tip_xyz, axis, J: np.ndarray) -> RetreatReading:
         """Add a frame: ``tip_xyz`` the kinematic tip and ``axis`` the tool axis (robot frame; the
@@ -147,11 +155,14 @@ class TipRetreat:
             return RetreatReading(None, self._fired())
         frame = (np.array([tip.u, tip.v]), np.asarray(tip_xyz, float).copy())
         reference = list(self._frames)[:self.k]
+        if len(self._anchor) < self.k and len(self._frames) < self.k + self.gap:
+            self._anchor.append(frame)
         if len(self._frames) < self.k + self.gap:
             self._frames.append(frame)
             return RetreatReading(None, False)
         forward = np.asarray(J, float) @ np.asarray(axis, float)[:2]
         forward = forward / max(float(np.linalg.norm(forward)), 1e-12)
+        self._anchored.append(-float(_unexplained([frame], self._anchor, J) @ forward))
         retreat = -float(_unexplained([frame], reference, J) @ forward)
         self._readings.append(retreat)
         if retreat < self.sustained_px:
