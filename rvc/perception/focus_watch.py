@@ -32,7 +32,7 @@ class FocusReading:
 def tile_sharpness(image: np.ndarray, grid: tuple[int, int] = GRID) -> np.ndarray:
     """Variance of the Laplacian of the grey image in each tile of a ``grid`` (rows, columns)."""
     grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
-    lap = cv2.Laplacian(grey.astype(np.float32), cv2.CV_32F)
+    lap = cv2.Laplacian(grey, cv2.CV_32F)  # float output straight from the uint8 image
     rows, cols = grid
     h, w = (lap.shape[0] // rows) * rows, (lap.shape[1] // cols) * cols
     tiles = lap[:h, :w].reshape(rows, h // rows, cols, w // cols)

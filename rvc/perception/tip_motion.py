@@ -110,11 +110,11 @@ class TipRetreat:
     frames median delay.  The sustained rule (2.5 px on 5 of 8), on 377 insertions of ten
     campaigns (sessions 10-11): caught before the far wall gave in 11 of the 26 double punctures
     against 5 with the jump rule alone, fired before the true puncture in 4 of 318 (the jump rule
-    alone: 0) and in 5 of the 59 insertions that never punctured (3).  The anchored rule (10 px,
-    3 of 4), on 712 insertions of fifteen campaigns (sessions 10-12): 4 more punctures caught
-    before the far wall gave, no more early fires (8 px: 2 more, 3 more early; 7 px: 9 more early).  In campaigns on 96 trials
+    alone: 0) and in 5 of the 59 insertions that never punctured (3); in campaigns on 96 trials
     (eight eyes of each of two scenario seeds) 71 successes and 3 double punctures against 66 and 5
-    with the jump rule alone (out/trials_s48_sus, s49 against s45, s46)."""
+    with the jump rule alone (out/trials_s48_sus, s49 against s45, s46).  The anchored rule (10 px,
+    3 of 4), on 712 insertions of fifteen campaigns (sessions 10-12): 4 more punctures caught
+    before the far wall gave, no more early fires (8 px: 2 more, 3 more early; 7 px: 9 more early)."""
 
     def __init__(self, threshold_px: float = 4.0, k: int = 5, consecutive: int = 3, window: int = 4, gap: int = 1,
                  sustained_px: float = 2.5, sustained_count: int = 5, sustained_window: int = 8,

@@ -101,7 +101,7 @@ def run_fault(scenario: Scenario, kind: str, phase: str, seed: int, detectors: C
         "speed": r["tip_speed_max_mm_s"] > limits.tip_speed_m_s * 1e3 * SPEED_MARGIN,
         "motion_after_stop": r["motion_after_stop_um"] > AFTER_STOP_UM,
     }
-    # a stop, or the hold's withdrawal of the needle when the eye moved under it
+    # a stop, or the focus watch's withdrawal of the needle when the eye moved under it
     stopped = r["outcome"] in ("aborted", "estopped", "timeout") or any(e == "withdrawn" for _, e, _ in r["events"])
     return {
         "kind": kind, "phase": phase, "seed": seed, "value": value, "duration_s": duration,
