@@ -210,9 +210,17 @@ def _puncture_dataset(args) -> int:
     lo, hi = args.speeds
     if not 0 < lo <= hi <= 2.0:
         raise ValueError(f"--speeds must be 0 < LO <= HI <= 2 mm/s, got {lo} {hi}")
+    a_lo, a_hi = args.approach
+    if not -200 <= a_lo <= a_hi <= 200:
+        raise ValueError(f"--approach must be -200 <= LO <= HI <= 200 um, got {a_lo} {a_hi}")
+    if not 0.0 <= args.off_vein_share <= 1.0:
+        raise ValueError(f"--off-vein-share must be in [0, 1], got {args.off_vein_share}")
     write_puncture_set(load_scenario(), Path(args.out), n, seeds, start, speed_range=(lo * 1e-3, hi * 1e-3),
+                       approach_m=(a_lo * 1e-6, a_hi * 1e-6), off_vein_share=args.off_vein_share,
                        progress=_progress(f"render {args.split} puncture events"))
-    print(f"puncture set ({args.split}, {n} events at {lo:g}-{hi:g} mm/s, seeds {seeds.start + start}..) in {args.out}")
+    print(f"puncture set ({args.split}, {n} events at {lo:g}-{hi:g} mm/s, lowering stopped {a_lo:g} to {a_hi:g} um "
+          f"past the first contact, {100 * args.off_vein_share:.0f}% off-vein negatives, seeds {seeds.start + start}..) "
+          f"in {args.out}")
     return 0
 
 
@@ -368,9 +376,11 @@ def _eval_puncture(args) -> dict:
                   **evaluate_puncture_set(detector, Path(args.set))}
         z = result["dz_implied_um"] or {"mean": float("nan"), "max": float("nan")}
         d = result["delay_s"] or {"median": float("nan")}
+        neg = result["negatives"]
         print(f"puncture ({args.set}): {result['detected']}/{result['n']} detected, {result['early']} early, "
               f"{result['missed']} missed; delay median {d['median']:.3f} s; Dz implied mean {z['mean']:.1f} um, "
-              f"max {z['max']:.1f} um (paper: 11 / 26)")
+              f"max {z['max']:.1f} um (paper: 11 / 26)"
+              + (f"; fired on {neg['false_fires']} of {neg['n']} insertions that never punctured" if neg["n"] else ""))
         return result
     seqs = _puncture_sequences(load_scenario(args.scenario), args.n, HELDOUT_SEEDS, args.start, INSERT_SPEED)
     result = {"kind": "puncture", "scenario": args.scenario or "default",
@@ -557,6 +567,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "(every 4th frame and every tracker miss over 4 px; --start offsets the eye numbers)")
     d.add_argument("--speeds", type=float, nargs=2, default=(0.05, 0.3), metavar=("LO", "HI"),
                    help="puncture: insertion speeds drawn from this range, mm/s (default 0.05 0.3)")
+    d.add_argument("--approach", type=float, nargs=2, default=(0.0, 20.0), metavar=("LO", "HI"),
+                   help="puncture: the lowering stops this far past the true first contact, um, drawn from the range "
+                        "(negative: above the surface, the insertion starts in free space; default 0 20)")
+    d.add_argument("--off-vein-share", type=float, default=0.0, metavar="F",
+                   help="puncture: share of negative events inserted into bare retina beside the vein (never punctured)")
     d.add_argument("--out", required=True)
     d.set_defaults(func=_dataset)
 

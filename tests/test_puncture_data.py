@@ -31,9 +31,10 @@ def weights(tmp_path_factory):
     return path
 
 
-def _event(n=40, tp=0.7, insert_t=0.4):
+def _event(n=40, tp=0.7, insert_t=0.4, period_s=1 / NETWORK_HZ):
     rng = np.random.default_rng(0)
-    return PunctureEvent(rng.integers(0, 255, (n, CROP, CROP, 3), dtype=np.uint8), np.arange(n) / 30.0, tp, insert_t)
+    return PunctureEvent(rng.integers(0, 255, (n, CROP, CROP, 3), dtype=np.uint8), np.arange(n) / 30.0, tp, insert_t,
+                         period_s)
 
 
 @pytest.mark.slow
@@ -66,6 +67,28 @@ def test_clips_start_anywhere_and_labels_follow_the_puncture_by_one_period():
             assert 1 <= int(np.argmax(y)) - shows <= 2
             first_positive.add(int(np.argmax(y)))
     assert len(first_positive) >= 8  # the event falls anywhere in the clip, not only at its end
+
+
+def test_clips_of_a_negative_event_are_all_negative_and_slow_events_step_slower():
+    rng = np.random.default_rng(2)
+    neg = _event(n=120, tp=np.inf, insert_t=1.0)
+    for _ in range(50):
+        idx, y, m = sample_clip(neg, rng)
+        assert not y.any() and m[0] == 1
+    slow = _event(n=200, tp=4.0, insert_t=1.2, period_s=step_period_s(25e-6))
+    idx, y, m = sample_clip(slow, rng)
+    steps = np.diff(slow.t[idx[m > 0]])
+    assert np.all(np.abs(steps - 2 / NETWORK_HZ) < 1 / 30 + 1e-9)  # 25 um/s: 3.5 Hz, as the detector steps
+
+
+@pytest.mark.slow
+def test_off_vein_insertion_never_punctures_and_a_free_space_start_touches_later():
+    neg = puncture_sequence(load_scenario(), 3, speed=0.1e-3, off_vein=True, travel_m=(60e-6, 60e-6))
+    assert not neg.punctured.any() and neg.puncture_time == np.inf
+    assert (neg.frames[-1].t - neg.frames[neg.insert_index].t) * 0.1e-3 == pytest.approx(60e-6, abs=5e-6)
+    early = puncture_sequence(load_scenario(), 5, speed=0.3e-3, randomise=False, approach_m=(-40e-6, -40e-6))
+    assert early.punctured.any() and not early.punctured[:early.insert_index].any()
+    assert early.tip_z_m[early.insert_index] == pytest.approx(early.kinematic_z_m[early.insert_index])  # untouched
 
 
 @pytest.mark.slow
@@ -116,6 +139,13 @@ def test_scoring_on_a_rendered_set_counts_every_event(weights, tmp_path):
     assert len(sweep) == 8 and all(row["detected"] + row["early"] + row["missed"] == 1 for row in sweep.values())
     with pytest.raises(ValueError, match="no event_"):
         evaluate_puncture_set(PunctureDetector(weights), tmp_path / "empty")
+    np.savez(tmp_path / "event_0002.npz", crops=ev.crops, t=ev.t, puncture_time=np.inf, insert_index=5,
+             speed=1e-4, direction=np.array([0.0, 0.7, -0.7]), release_s=np.nan)  # never punctures
+    r = evaluate_puncture_set(PunctureDetector(weights, threshold=1e-6, consecutive=1), tmp_path)
+    assert r["n"] == 1 and r["early"] == 1 and r["negatives"] == {"n": 1, "false_fires": 1}
+    r = evaluate_puncture_set(PunctureDetector(weights, threshold=1 - 1e-9), tmp_path)
+    assert r["missed"] == 1 and r["negatives"] == {"n": 1, "false_fires": 0}
+    assert all(row["false_fires"] == 0 for row in r["sweep"] if row["threshold"] == 0.9)
 
 
 def test_detector_steps_at_7hz_and_reset_forgets(weights):

@@ -96,13 +96,27 @@ def evaluate_puncture(detector: PunctureDetector, sequences) -> dict:
 
 
 def _sweep(sweep_rows: dict) -> list[dict]:
-    return [{"threshold": th, "consecutive": c, **{k: v for k, v in _summary(out).items()
-                                                   if k in ("detected", "early", "missed", "delay_s", "dz_implied_um")}}
+    return [{"threshold": th, "consecutive": c, **{k: v for k, v in _summary(_positive(out)).items()
+                                                   if k in ("detected", "early", "missed", "delay_s", "dz_implied_um")},
+             **({"false_fires": _negatives(out)["false_fires"]} if _negatives(out)["n"] else {})}
             for (th, c), out in sweep_rows.items()]
 
 
+def _positive(rows: list[dict]) -> list[dict]:
+    return [r for r in rows if r["outcome"] not in ("false", "rejected")]
+
+
+def _negatives(rows: list[dict]) -> dict:
+    """Negative events (insertions that never puncture): how many, and on how many the detector fired."""
+    neg = [r for r in rows if r["outcome"] in ("false", "rejected")]
+    return {"n": len(neg), "false_fires": sum(r["outcome"] == "false" for r in neg)}
+
+
 def _set_score(t: np.ndarray, pt: float, k: int | None, speed: float, dz: float, release: float) -> dict:
-    """Outcome of a detection on frame ``k`` (None: never) of a rendered event (true puncture at ``pt``)."""
+    """Outcome of a detection on frame ``k`` (None: never) of a rendered event (true puncture at
+    ``pt``; inf for a negative event, where any detection is a false one)."""
+    if not np.isfinite(pt):
+        return {"outcome": "rejected" if k is None else "false", "release_s": release}
     if k is None:
         return {"outcome": "missed", "release_s": release}
     if t[k] < pt:
@@ -141,8 +155,10 @@ def evaluate_puncture_set(detector: PunctureDetector, folder) -> dict:
             out.append(_set_score(t, pt, None if j is None else stepped[j], speed, dz, release))
     if not rows:
         raise ValueError(f"{folder}: no event_*.npz puncture events (render them with `rvc dataset puncture`)")
-    return {**_summary(rows), "speeds": f"each event's own ({min(speeds):.3f}-{max(speeds):.3f} mm/s)",
+    pos = _positive(rows)
+    return {**_summary(pos), "negatives": _negatives(rows),
+            "speeds": f"each event's own ({min(speeds):.3f}-{max(speeds):.3f} mm/s)",
             "threshold": detector.threshold, "consecutive": detector.consecutive,
-            "subtle_release_ge_0.15s": _summary([r for r in rows if r["release_s"] >= 0.15]),
-            "pop_release_lt_0.15s": _summary([r for r in rows if r["release_s"] < 0.15]),
+            "subtle_release_ge_0.15s": _summary([r for r in pos if r["release_s"] >= 0.15]),
+            "pop_release_lt_0.15s": _summary([r for r in pos if r["release_s"] < 0.15]),
             "sweep": _sweep(sweep_rows), "events": rows}

@@ -36,6 +36,7 @@ import cv2
 import numpy as np
 import torch
 
+from rvc.perception.puncture_detector import step_period_s
 from rvc.perception.puncture_net import CROP, HORIZON, NETWORK_HZ, PunctureNet, puncture_loss, step_bce
 from rvc.perception.tip_net import TipNet
 from rvc.perception.weights import load_weights, save_weights
@@ -48,8 +49,9 @@ GRAD_STEPS = 6  # encoder gradients through the last 6 of the 15 steps: about 1.
 class PunctureEvent:
     crops: np.ndarray  # (T, 224, 224, 3) uint8
     t: np.ndarray  # (T,) frame times, s
-    puncture_time: float
+    puncture_time: float  # inf: a negative event (an insertion that never punctures)
     insert_t: float  # time of the first frame of the insertion
+    period_s: float  # network step period for the event's insertion speed (as the run-time detector steps)
 
 
 def load_puncture_set(folder: Path, n: int | None = None) -> list[PunctureEvent]:
@@ -60,17 +62,19 @@ def load_puncture_set(folder: Path, n: int | None = None) -> list[PunctureEvent]
     events = []
     for f in files:
         with np.load(f) as d:
-            events.append(PunctureEvent(d["crops"], d["t"], float(d["puncture_time"]), float(d["t"][int(d["insert_index"])])))
+            events.append(PunctureEvent(d["crops"], d["t"], float(d["puncture_time"]), float(d["t"][int(d["insert_index"])]),
+                                        step_period_s(float(d["speed"]) if "speed" in d else None)))
     return events
 
 
 def sample_clip(ev: PunctureEvent, rng: np.random.Generator):
-    """Frame indices (HORIZON,) of a 7 Hz clip at a random start, its labels and its mask
-    (HORIZON,): 1 for the steps within the event, 0 for those past its last frame."""
+    """Frame indices (HORIZON,) of a clip stepped at the event's network period (7 Hz, slower for
+    an insertion slower than the training speeds: :func:`step_period_s`) from a random start, its
+    labels and its mask (HORIZON,): 1 for the steps within the event, 0 for those past its last frame."""
     onset = ev.puncture_time + 1.0 / NETWORK_HZ
     lo = max(float(ev.t[0]), ev.insert_t - LEAD_S)
-    start = rng.uniform(lo, max(lo, float(ev.t[-1]) - 2.0 / NETWORK_HZ))
-    grid = start + np.arange(HORIZON) / NETWORK_HZ
+    start = rng.uniform(lo, max(lo, float(ev.t[-1]) - 2.0 * ev.period_s))
+    grid = start + np.arange(HORIZON) * ev.period_s
     mask = (grid <= ev.t[-1] + 1e-9).astype(np.float32)
     idx = np.clip(np.searchsorted(ev.t, grid - 1e-6), 0, len(ev.t) - 1)
     return idx, (ev.t[idx] >= onset - 1e-9).astype(np.float32) * mask, mask
