@@ -172,3 +172,14 @@ def test_an_estimate_that_slides_back_slowly_is_caught_against_where_the_inserti
     assert not any(r.fired for r in _insert(unanchored, 90, retreat_at=30, retreat_px=slide, noise=0.2))
     readings = _insert(TipRetreat(), 90, retreat_at=30, retreat_px=slide, noise=0.2)
     assert 30 + 19 <= next(i for i, r in enumerate(readings) if r.fired) <= 30 + 23
+
+
+def test_estimates_that_jump_ahead_of_the_tip_stay_out_of_the_reference():
+    """A doubtful tracker jumping 11 px *ahead* of the tip for three frames (a campaign insertion in
+    tenting on eye 3): kept in the reference they dragged it forward, and the estimate's return to the
+    tip read as a 10 px retreat (a hold outside the vein)."""
+    spikes = dict(retreat_at=50, retreat_px=-11.0, back_after=53, noise=0.3)
+    assert any(r.fired for r in _insert(TipRetreat(ahead_px=1e9), 90, **spikes))
+    assert not any(r.fired for r in _insert(TipRetreat(), 90, **spikes))
+    with pytest.raises(ValueError, match="tip-retreat"):
+        TipRetreat(ahead_px=0.0)

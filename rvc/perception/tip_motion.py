@@ -100,8 +100,10 @@ class TipRetreat:
     and stays there), or when ``consecutive`` of the last ``window`` lie ``anchored_px`` or more
     behind where the insertion began (an estimate that slides back a pixel a frame, which the
     sliding reference follows: a fault run at 175 px/mm slid 11 px in 1.3 s and the far wall
-    gave first).  Frames at or over ``sustained_px`` are kept out of the reference, so a slow
-    retreat cannot drag it along.
+    gave first).  Frames at or over ``sustained_px`` behind, or ``ahead_px`` or more ahead, are kept
+    out of the reference, so a slow retreat cannot drag it along, nor a doubtful tracker jumping
+    ahead of the tip pull it forward (three such frames on a campaign insertion in tenting, and the
+    estimate's return to the tip read as a 10 px retreat: a hold outside the vein).
 
     Parameters from replays of the insertions recorded in campaigns (throwaway scripts, not
     commands).  The jump rule (4 px, k 5, gap 1, 3 of 4), on the 177 insertions of the five
@@ -114,20 +116,22 @@ class TipRetreat:
     (eight eyes of each of two scenario seeds) 71 successes and 3 double punctures against 66 and 5
     with the jump rule alone (out/trials_s48_sus, s49 against s45, s46).  The anchored rule (10 px,
     3 of 4), on 712 insertions of fifteen campaigns (sessions 10-12): 4 more punctures caught
-    before the far wall gave, no more early fires (8 px: 2 more, 3 more early; 7 px: 9 more early)."""
+    before the far wall gave, no more early fires (8 px: 2 more, 3 more early; 7 px: 9 more early).
+    The ahead rule (4 px), on 667 insertions of the campaigns out/trials_s40-s57 (sessions 10-12): on 7 of the
+    120 insertions that never punctured it fires instead of 11, the same 498 of 547 punctures caught."""
 
     def __init__(self, threshold_px: float = 4.0, k: int = 5, consecutive: int = 3, window: int = 4, gap: int = 1,
                  sustained_px: float = 2.5, sustained_count: int = 5, sustained_window: int = 8,
-                 anchored_px: float = 10.0, min_confidence: float = 0.1):
+                 anchored_px: float = 10.0, min_confidence: float = 0.1, ahead_px: float = 4.0):
         if (not 0 < sustained_px <= threshold_px <= anchored_px or k < 1 or not 1 <= consecutive <= window or gap < 0
-                or not 1 <= sustained_count <= sustained_window or not 0 <= min_confidence < 1):
+                or not 1 <= sustained_count <= sustained_window or not 0 <= min_confidence < 1 or ahead_px <= 0):
             raise ValueError(f"bad tip-retreat parameters: threshold_px={threshold_px}, k={k}, "
                              f"consecutive={consecutive}, window={window}, gap={gap}, sustained_px={sustained_px}, "
                              f"sustained_count={sustained_count}, sustained_window={sustained_window}, "
-                             f"anchored_px={anchored_px}, min_confidence={min_confidence}")
+                             f"anchored_px={anchored_px}, min_confidence={min_confidence}, ahead_px={ahead_px}")
         self.threshold_px, self.k, self.consecutive, self.window = threshold_px, k, consecutive, window
         self.sustained_px, self.sustained_count, self.sustained_window = sustained_px, sustained_count, sustained_window
-        self.gap, self.anchored_px, self.min_confidence = gap, anchored_px, min_confidence
+        self.gap, self.anchored_px, self.min_confidence, self.ahead_px = gap, anchored_px, min_confidence, ahead_px
         self.reset()
 
     def reset(self, at_rest=()) -> None:
@@ -165,6 +169,6 @@ class TipRetreat:
         self._anchored.append(-float(_unexplained([frame], self._anchor, J) @ forward))
         retreat = -float(_unexplained([frame], reference, J) @ forward)
         self._readings.append(retreat)
-        if retreat < self.sustained_px:
+        if -self.ahead_px < retreat < self.sustained_px:
             self._frames.append(frame)
         return RetreatReading(retreat, self._fired())
