@@ -213,8 +213,6 @@ def _puncture_dataset(args) -> int:
     a_lo, a_hi = args.approach
     if not -200 <= a_lo <= a_hi <= 200:
         raise ValueError(f"--approach must be -200 <= LO <= HI <= 200 um, got {a_lo} {a_hi}")
-    if not 0.0 <= args.off_vein_share <= 1.0:
-        raise ValueError(f"--off-vein-share must be in [0, 1], got {args.off_vein_share}")
     write_puncture_set(load_scenario(), Path(args.out), n, seeds, start, speed_range=(lo * 1e-3, hi * 1e-3),
                        approach_m=(a_lo * 1e-6, a_hi * 1e-6), off_vein_share=args.off_vein_share,
                        progress=_progress(f"render {args.split} puncture events"))

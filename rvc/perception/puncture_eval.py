@@ -95,20 +95,27 @@ def evaluate_puncture(detector: PunctureDetector, sequences) -> dict:
     }
 
 
+NEGATIVE_OUTCOMES = ("false", "rejected")  # of an event that never punctures: fired on, or not
+
+
 def _sweep(sweep_rows: dict) -> list[dict]:
-    return [{"threshold": th, "consecutive": c, **{k: v for k, v in _summary(_positive(out)).items()
-                                                   if k in ("detected", "early", "missed", "delay_s", "dz_implied_um")},
-             **({"false_fires": _negatives(out)["false_fires"]} if _negatives(out)["n"] else {})}
-            for (th, c), out in sweep_rows.items()]
+    rows = []
+    for (th, c), out in sweep_rows.items():
+        neg = _negatives(out)
+        rows.append({"threshold": th, "consecutive": c,
+                     **{k: v for k, v in _summary(_positive(out)).items()
+                        if k in ("detected", "early", "missed", "delay_s", "dz_implied_um")},
+                     **({"false_fires": neg["false_fires"]} if neg["n"] else {})})
+    return rows
 
 
 def _positive(rows: list[dict]) -> list[dict]:
-    return [r for r in rows if r["outcome"] not in ("false", "rejected")]
+    return [r for r in rows if r["outcome"] not in NEGATIVE_OUTCOMES]
 
 
 def _negatives(rows: list[dict]) -> dict:
     """Negative events (insertions that never puncture): how many, and on how many the detector fired."""
-    neg = [r for r in rows if r["outcome"] in ("false", "rejected")]
+    neg = [r for r in rows if r["outcome"] in NEGATIVE_OUTCOMES]
     return {"n": len(neg), "false_fires": sum(r["outcome"] == "false" for r in neg)}
 
 

@@ -117,8 +117,9 @@ class TipRetreat:
     with the jump rule alone (out/trials_s48_sus, s49 against s45, s46).  The anchored rule (10 px,
     3 of 4), on 712 insertions of fifteen campaigns (sessions 10-12): 4 more punctures caught
     before the far wall gave, no more early fires (8 px: 2 more, 3 more early; 7 px: 9 more early).
-    The ahead rule (4 px), on 667 insertions of the campaigns out/trials_s40-s57 (sessions 10-12): on 7 of the
-    120 insertions that never punctured it fires instead of 11, the same 498 of 547 punctures caught."""
+    The ahead rule (4 px), on 667 insertions of the campaigns out/trials_s40-s57 (sessions
+    10-12): on 7 of the 120 insertions that never punctured it fires instead of 11, the same 498
+    of 547 punctures caught."""
 
     def __init__(self, threshold_px: float = 4.0, k: int = 5, consecutive: int = 3, window: int = 4, gap: int = 1,
                  sustained_px: float = 2.5, sustained_count: int = 5, sustained_window: int = 8,

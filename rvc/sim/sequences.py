@@ -236,7 +236,7 @@ def write_puncture_set(base: Scenario, out: Path, n: int, seeds: range, start: i
         except RuntimeError as e:
             log(f"skipped: {e}")
             continue
-        first = max(0, seq.insert_index - int(round(KEEP_BEFORE_S * 30)))
+        first = int(np.searchsorted(seq.times, seq.times[seq.insert_index] - KEEP_BEFORE_S - 1e-9))
         centres = seq.tip_px + rng.uniform(-jitter_px, jitter_px, 2) + rng.normal(0, jitter_px / 3, seq.tip_px.shape)
         np.savez_compressed(
             out / f"event_{seed}.npz",
