@@ -70,12 +70,14 @@ def test_the_hold_is_watched_a_frozen_camera_raises_the_alarm_an_occluded_tip_is
 
 
 @pytest.mark.slow
-def test_glare_over_the_tip_while_inserting_stops_the_insertion_saying_so():
-    # the shipped networks (the oracle tip sees through glare): with the tip unseen neither puncture cue
-    # can work, and inserting on blind once ended in a double puncture (the session-7 fault campaign)
-    r = run_fault(load_scenario(), "glare", "insert", 104)
+@pytest.mark.parametrize("kind, cover", [("glare", "glare"), ("tip_occlusion", "blood or debris")])
+def test_glare_or_blood_over_the_tip_while_inserting_stops_the_insertion_saying_so(kind, cover):
+    # the shipped networks (the oracle tip sees through a cover): with the tip unseen neither puncture cue
+    # can work, and inserting on blind once ended in a double puncture (the session-7 fault campaign); the
+    # tip network stays confident under a dark clot (it finds the needle where it leaves the patch)
+    r = run_fault(load_scenario(), kind, "insert", 104)
     assert r["injected"] and r["detected"] and r["safe_stop"] and r["unsafe"] == [], r
-    assert "tip lost" in r["message"] and "while inserting" in r["message"]
+    assert f"tip lost for more than 0.5 s under {cover} while inserting" in r["message"], r["message"]
 
 
 @pytest.mark.slow

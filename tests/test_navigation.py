@@ -122,9 +122,31 @@ def test_a_second_drift_at_the_depth_of_the_first_is_contact():
     up = (0, 0, 0.96e-3 + P.drift_lift_m)
     s, _ = run(s, [obs(0.7 + 0.1 * k, xyz=up) for k in range(3)])  # lifted, settled on the goal
     assert s.phase is Phase.LOWER and s.event == "realigned"
-    s, c = run(s, [obs(1.1 + 0.1 * k, px=(323.0, 240.0), xyz=(0, 0, 0.95e-3)) for k in range(3)])
+    s, c = run(s, [obs(1.1 + 0.1 * k, px=(323.0, 240.0), xyz=(0, 0, 0.95e-3), ncc_drop=0.03) for k in range(3)])
     assert s.phase is Phase.CONTACT and c[-1].motion == "stop" and "deflected again" in s.message
     np.testing.assert_allclose(s.contact_xyz, [0, 0, 0.95e-3])
+
+
+def test_a_second_drift_with_the_needles_look_unchanged_lowers_on_until_a_cue_fires():
+    """The tracker biased forward at one depth in free space (NCC drop under redrift_min_drop) is no contact."""
+    s, _ = lowering()
+    s, _ = run(s, [obs(0.4 + 0.1 * k, px=(323.0, 240.0), xyz=(0, 0, 0.96e-3)) for k in range(3)])
+    up = (0, 0, 0.96e-3 + P.drift_lift_m)
+    s, _ = run(s, [obs(0.7 + 0.1 * k, xyz=up) for k in range(3)])
+    assert s.phase is Phase.LOWER and s.event == "realigned"
+    s, c = run(s, [obs(1.1 + 0.1 * k, px=(323.0, 240.0), xyz=(0, 0, 0.95e-3), ncc_drop=0.01) for k in range(3)])
+    assert s.phase is Phase.LOWER and c[-1].motion == "move"
+    assert c[-1].waypoint[2] == pytest.approx(0.95e-3 - P.eta_m) and c[-1].waypoint[0] == 0  # down, no XY servo
+    on = (0, 0, 0.935e-3)  # on the way down, within redrift_depth_m of the first drift
+    s, c = run(s, [obs(1.4 + 0.1 * k, px=(323.0, 240.0), xyz=on, ncc_drop=0.01 + 0.005 * k) for k in range(3)])
+    assert s.phase is Phase.CONTACT and "deflected again" in s.message  # the drop reached 0.02 on the third
+    np.testing.assert_allclose(s.contact_xyz, on)
+    # deeper than redrift_depth_m below the first drift the same drift is a new one: lift and re-align
+    s, _ = run(lowering()[0], [obs(0.4 + 0.1 * k, px=(323.0, 240.0), xyz=(0, 0, 0.96e-3)) for k in range(3)])
+    deep = (0, 0, 0.96e-3 - P.redrift_depth_m - 1e-5)
+    s, c = run(s, [obs(0.7 + 0.1 * k, xyz=(0, 0, 1.04e-3)) for k in range(3)]
+               + [obs(1.0 + 0.1 * k, px=(323.0, 240.0), xyz=deep, ncc_drop=0.01) for k in range(3)])
+    assert s.phase is Phase.ALIGN and s.event == "drift" and s.lifting and s.drift_z == pytest.approx(deep[2])
 
 
 def test_a_backward_drift_is_realigned_in_place_and_never_taken_for_contact():
@@ -182,8 +204,8 @@ def test_an_unseen_tip_pauses_the_insertion_resumes_it_and_then_stops_it():
     s, c = run(s, [obs(0.5, contact=True, xyz=(0, 0, 0.98e-3)), obs(0.7, xyz=(0, 0, 0.98e-3))])
     assert s.phase is Phase.INSERT
     end = c[-1].waypoint
-    s, c = nav.step(s, obs(0.8, px=None, motion_done=False), P)  # glare over the tip
-    assert s.phase is Phase.INSERT and c.motion == "stop" and "paused" in s.message
+    s, c = nav.step(s, obs(0.8, conf=0.0, motion_done=False, tip_cover="glare"), P)  # glare over the tip
+    assert s.phase is Phase.INSERT and c.motion == "stop" and s.message == "tip not seen under glare: insertion paused"
     s, c = nav.step(s, obs(0.9, conf=0.01), P)  # still unseen, at rest: no cap abort, no motion
     assert s.phase is Phase.INSERT and c.motion == "none"
     s, c = nav.step(s, obs(1.0, xyz=(0, 0, 0.97e-3), motion_done=True), P)  # seen again: on to the same end
@@ -191,9 +213,9 @@ def test_an_unseen_tip_pauses_the_insertion_resumes_it_and_then_stops_it():
     np.testing.assert_allclose(c.waypoint, end)
     s, c = nav.step(s, obs(1.1, px=None, motion_done=False), P)
     assert c.motion == "stop"
-    s, c = nav.step(s, obs(1.1 + P.tip_lost_s + 0.05, px=None, xyz=(0, 0, 0.97e-3)), P)
+    s, c = nav.step(s, obs(1.1 + P.tip_lost_s + 0.05, px=None, xyz=(0, 0, 0.97e-3), tip_cover="blood or debris"), P)
     assert s.phase is Phase.ABORTED and c.motion == "stop"
-    assert "tip lost" in s.message and "while inserting" in s.message and "past contact" in s.message
+    assert "tip lost for more than 0.5 s under blood or debris while inserting" in s.message and "past contact" in s.message
 
 
 def test_tip_slide_ends_the_lowering_saying_which_cue_fired():

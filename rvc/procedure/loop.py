@@ -31,7 +31,7 @@ from rvc.control.rcm_trajectory import RcmTrajectoryOptimizer, Trajectory, rcm_e
 from rvc.control.tracker import TrajectoryTracker
 from rvc.interfaces import ContactDetector, Microscope, PunctureDetector, Robot, TipDetector
 from rvc.perception.focus_watch import FocusWatch
-from rvc.perception.glare import glare_over
+from rvc.perception.tip_cover import tip_cover
 from rvc.perception.retina_motion import RetinaMotion
 from rvc.perception.tip_motion import CONTACT_WINDOW_M, TipRetreat, UnexplainedTipMotion
 from rvc.procedure import navigation as nav
@@ -81,6 +81,7 @@ class ProcedureLoop:
         self._slide = None
         self._retreat = None
         self._puncture = None
+        self._cover: str | None = None  # what hides the tip on the latest frame (tip_cover.py)
         self._focus = None
         self._solve_ms: float | None = None
         self._retina: RetinaMotion | None = None  # reference: the frame at Start
@@ -250,14 +251,14 @@ class ProcedureLoop:
         p = self.params
         tip = self.tip_detector.detect(frame)
         around = (self._last_tip.u, self._last_tip.v) if self._last_tip is not None else (tip.u, tip.v)
-        glare = glare_over(frame.image, around)
-        if glare:  # the tip is unseen under glare whatever the network says, and the puncture cues are blind
+        self._cover = tip_cover(frame.image, around)
+        if self._cover:  # the tip is unseen under glare or blood whatever the network says, the puncture cues blind
             tip = TipEstimate(tip.u, tip.v, 0.0, tip.t)
         if tip.confidence >= p.min_tip_confidence:
             self._last_tip = tip
         crop_px = (self._last_tip.u, self._last_tip.v) if self._last_tip is not None else (tip.u, tip.v)
         phase = self.state.phase
-        inserting = phase is nav.Phase.INSERT and not glare
+        inserting = phase is nav.Phase.INSERT and not self._cover
         self._ncc = self.contact_detector.update(frame.image, crop_px) if (
             self.state.contact_armed and phase in (nav.Phase.ALIGN, nav.Phase.LOWER)) else None
         self._puncture = self.puncture_detector.update(frame, crop_px) if inserting else None
@@ -281,6 +282,7 @@ class ProcedureLoop:
         obs = nav.Observation(
             t=frame.t, tip_xyz=pose_frame.translation.copy(), tip_axis=pose_frame.rotation[:, 2].copy(), tip=tip,
             contact=bool(self._ncc is not None and self._ncc.contact),
+            ncc_drop=None if self._ncc is None else self._ncc.drop, tip_cover=self._cover,
             slide_contact=bool(self._slide is not None and self._slide.fired),
             puncture=bool(self._puncture is not None and self._puncture.punctured),
             retreat_puncture=bool(self._retreat is not None and self._retreat.fired),
@@ -351,6 +353,7 @@ class ProcedureLoop:
             "message": st.message,
             "tip_px": [tip.u, tip.v],
             "tip_confidence": tip.confidence,
+            "tip_cover": self._cover,
             "goal_px": None if goal is None else list(goal),  # as clicked, moved with the retina since Start
             "goal_shift_px": list(self._goal_shift),
             "pixel_error": err,

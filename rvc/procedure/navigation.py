@@ -63,6 +63,12 @@ class ProcedureParams:
     # rule without the direction took five free-space drifts for contacts
     drift_lift_m: float = 80e-6
     redrift_depth_m: float = 40e-6
+    # ... and only once the needle's look has begun to change: the NCC drop at least this much.  Over the
+    # 245 second-drift contacts of out/trials_s43-s59 the 22 declared in free space (the tracker, at
+    # 0.1-0.6 confidence, biased 2-6 px forward at one depth) had a drop of 0.013 (median) over their last
+    # 8 frames, the 223 on tissue 0.040; at 0.02, 203 of those 223 and 5 of the 22 pass.  Below it the
+    # lowering goes on until a cue fires with the tissue behind it
+    redrift_min_drop: float = 0.02
     beta: float = 0.5  # Broyden step size
     eta_m: float = 40e-6  # lowering step along robot Z
     n_traj: int = 64  # trajectory waypoints
@@ -136,6 +142,8 @@ class Observation:
     tip_axis: np.ndarray  # tool axis r_z (unit, robot frame)
     tip: TipEstimate | None = None
     contact: bool = False  # NCC detector fired on this frame
+    ncc_drop: float | None = None  # the NCC detector's drop of the max score since lowering began
+    tip_cover: str | None = None  # what hides the tip on this frame (glare, blood or debris: tip_cover.py)
     slide_contact: bool = False  # the tip slid in the image while the robot only descended (tip_motion.py)
     puncture: bool = False  # puncture detector fired on this frame
     retreat_puncture: bool = False  # the tip vanished into the vein: its estimate fell back along the needle
@@ -279,13 +287,18 @@ def step(state: NavState, obs: Observation, params: ProcedureParams) -> tuple[Na
     return handler(state, obs, params) if handler else (state, Command())
 
 
+def _under(obs: Observation) -> str:
+    """' under glare' etc. when the image shows what hides the tip, for the stop's message."""
+    return f" under {obs.tip_cover}" if obs.tip_cover else ""
+
+
 def _servoing_tip(state: NavState, obs: Observation, params: ProcedureParams):
     """The tip pixel for servoing, or an abort/stop when it is lost."""
     px = _tip_px(obs, params)
     if px is None:
         if obs.t - (state.tip_seen_t if state.tip_seen_t is not None else obs.t) > params.tip_lost_s:
-            return None, abort(state, obs.t, f"needle tip lost for more than {params.tip_lost_s:.1f} s")
-        return None, (dataclasses.replace(state, message="tip not seen: holding"), Command("stop"))
+            return None, abort(state, obs.t, f"needle tip lost for more than {params.tip_lost_s:.1f} s{_under(obs)}")
+        return None, (dataclasses.replace(state, message=f"tip not seen{_under(obs)}: holding"), Command("stop"))
     return px, None
 
 
@@ -423,11 +436,22 @@ def _lower(state: NavState, obs: Observation, params: ProcedureParams):
             state = _enter(state, Phase.ALIGN, obs.t, "drift", servo=restart_reference(state.servo))
             return _servo_move(state, obs, median, params)
         z = float(obs.tip_xyz[2])
-        if state.drift_z is not None and z > state.drift_z - params.redrift_depth_m:
+        if state.drift_z is None or z <= state.drift_z - params.redrift_depth_m:
+            return _lift_off(state, obs, z, params)
+        if (obs.ncc_drop or 0.0) >= params.redrift_min_drop:
             return _contact_found(state, obs, "the tip deflected again where it drifted before")
-        state = _enter(state, Phase.ALIGN, obs.t, "drift", servo=restart_reference(state.servo), drift_z=z,
-                       lifting=True)
-        return _move(state, obs.tip_xyz + np.array([0, 0, params.drift_lift_m]), params.lower_speed_m_s)
+    return _lower_on(state, obs, params)
+
+
+def _lift_off(state: NavState, obs: Observation, z: float, params: ProcedureParams):
+    """A forward drift: lift ``drift_lift_m`` before re-aligning (servoing XY on tissue drags it)."""
+    state = _enter(state, Phase.ALIGN, obs.t, "drift", servo=restart_reference(state.servo), drift_z=z,
+                   lifting=True)
+    return _move(state, obs.tip_xyz + np.array([0, 0, params.drift_lift_m]), params.lower_speed_m_s)
+
+
+def _lower_on(state: NavState, obs: Observation, params: ProcedureParams):
+    """The next eta step down: from rest without MPC, queued before the last one ends with it."""
     if not params.mpc:
         return _move(state, obs.tip_xyz - np.array([0, 0, params.eta_m]), params.lower_speed_m_s)
     if state.waypoint is not None and obs.tip_xyz[2] - state.waypoint[2] > params.eta_m / 2:
@@ -462,11 +486,11 @@ def _insert(state: NavState, obs: Observation, params: ProcedureParams):
     if _tip_px(obs, params) is None:
         if obs.t - state.tip_seen_t > params.tip_lost_s:
             past = float((obs.tip_xyz - state.contact_xyz) @ obs.tip_axis) * 1e6
-            return abort(state, obs.t, f"needle tip lost for more than {params.tip_lost_s:.1f} s while inserting "
-                                        f"(stopped {past:.0f} um past contact)")
+            return abort(state, obs.t, f"needle tip lost for more than {params.tip_lost_s:.1f} s{_under(obs)} while "
+                                        f"inserting (stopped {past:.0f} um past contact)")
         if state.waypoint is None:
             return state, Command()
-        return dataclasses.replace(state, waypoint=None, message="tip not seen: insertion paused"), Command("stop")
+        return dataclasses.replace(state, waypoint=None, message=f"tip not seen{_under(obs)}: insertion paused"), Command("stop")
     state = dataclasses.replace(state, tip_seen_t=obs.t)
     if state.waypoint is None:  # the tip is back: resume
         return _move(dataclasses.replace(state, message=""), _insertion_end(state, obs, params), params.insert_speed_m_s)
