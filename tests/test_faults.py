@@ -70,14 +70,21 @@ def test_the_hold_is_watched_a_frozen_camera_raises_the_alarm_an_occluded_tip_is
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kind, cover", [("glare", "glare"), ("tip_occlusion", "blood or debris")])
-def test_glare_or_blood_over_the_tip_while_inserting_stops_the_insertion_saying_so(kind, cover):
+@pytest.mark.parametrize("kind, phase, says", [
+    ("glare", "insert", "under glare while inserting"),
+    ("tip_occlusion", "insert", "under blood or debris while inserting"),
+    ("tip_occlusion", "lower", "under blood or debris"),
+])
+def test_glare_or_blood_over_the_tip_stops_the_procedure_saying_so(kind, phase, says):
     # the shipped networks (the oracle tip sees through a cover): with the tip unseen neither puncture cue
     # can work, and inserting on blind once ended in a double puncture (the session-7 fault campaign); the
-    # tip network stays confident under a dark clot (it finds the needle where it leaves the patch)
-    r = run_fault(load_scenario(), kind, "insert", 104)
+    # tip network stays confident under a dark clot (it finds the needle where it leaves the patch), and
+    # the clot's darkness over the NCC template is no contact (it once started an insertion)
+    r = run_fault(load_scenario(), kind, phase, 104)
     assert r["injected"] and r["detected"] and r["safe_stop"] and r["unsafe"] == [], r
-    assert f"tip lost for more than 0.5 s under {cover} while inserting" in r["message"], r["message"]
+    assert r["message"].startswith("needle tip lost for more than 0.5 s") and says in r["message"], r["message"]
+    if phase == "lower":
+        assert "inserting" not in r["message"] and not any(e == "contact" for _, e, _ in r["events"]), r["events"]
 
 
 @pytest.mark.slow

@@ -259,8 +259,8 @@ class ProcedureLoop:
         crop_px = (self._last_tip.u, self._last_tip.v) if self._last_tip is not None else (tip.u, tip.v)
         phase = self.state.phase
         inserting = phase is nav.Phase.INSERT and not self._cover
-        self._ncc = self.contact_detector.update(frame.image, crop_px) if (
-            self.state.contact_armed and phase in (nav.Phase.ALIGN, nav.Phase.LOWER)) else None
+        self._ncc = self.contact_detector.update(frame.image, crop_px) if (  # a cover is no contact
+            self.state.contact_armed and phase in (nav.Phase.ALIGN, nav.Phase.LOWER) and not self._cover) else None
         self._puncture = self.puncture_detector.update(frame, crop_px) if inserting else None
         self._track_retina(frame, request)
         if phase in (nav.Phase.INSERT, nav.Phase.PUNCTURE, nav.Phase.HOLD):  # the needle in the tissue
