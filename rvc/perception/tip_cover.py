@@ -41,22 +41,30 @@ def _disc(image: np.ndarray, centre, radius_px: float) -> np.ndarray:
     return image[y1:y2, x1:x2][(xx - cu) ** 2 + (yy - cv) ** 2 <= radius_px**2]
 
 
+def _glare(px: np.ndarray) -> float:
+    return float((px.min(axis=1) >= SATURATED).mean()) if len(px) else 0.0
+
+
+def _dark(px: np.ndarray) -> float:
+    return float((px.max(axis=1) <= DARK).mean()) if len(px) else 0.0
+
+
 def glare_share(image: np.ndarray, centre, radius_px: float = RADIUS_PX) -> float:
     """Share of the disc about ``centre`` whose pixels are saturated (0 off the image)."""
-    px = _disc(image, centre, radius_px)
-    return float((px.min(axis=1) >= SATURATED).mean()) if len(px) else 0.0
+    return _glare(_disc(image, centre, radius_px))
 
 
 def dark_share(image: np.ndarray, centre, radius_px: float = RADIUS_PX) -> float:
     """Share of the disc about ``centre`` whose pixels are nearly black: blood, debris (0 off the image)."""
-    px = _disc(image, centre, radius_px)
-    return float((px.max(axis=1) <= DARK).mean()) if len(px) else 0.0
+    return _dark(_disc(image, centre, radius_px))
 
 
 def tip_cover(image: np.ndarray, centre) -> str | None:
-    """What hides the tip at ``centre``: ``"glare"``, ``"blood or debris"``, or None when it is in view."""
-    if glare_share(image, centre) >= GLARE_SHARE:
+    """What hides the tip at ``centre``: ``"glare"``, ``"blood or debris"``, or None when it is in view
+    (the disc read once per frame)."""
+    px = _disc(image, centre, RADIUS_PX)
+    if _glare(px) >= GLARE_SHARE:
         return "glare"
-    if dark_share(image, centre) >= DARK_SHARE:
+    if _dark(px) >= DARK_SHARE:
         return "blood or debris"
     return None

@@ -407,7 +407,8 @@ def _servo_move(state: NavState, obs: Observation, tip_px: np.ndarray, params: P
 
 def _lower(state: NavState, obs: Observation, params: ProcedureParams):
     """eta steps along robot Z (paper eq. needle_lowering); lift off and back to ALIGN when the drift
-    exceeds ``drift_px``; contact when it does so again at the same depth.
+    exceeds ``drift_px``; contact when it does so again at the same depth with the NCC drop begun
+    (``redrift_min_drop``).
 
     Without MPC each step starts from rest after the drift was judged on
     ``settle_frames`` frames; with MPC the next step is queued before the last
