@@ -52,8 +52,15 @@ def test_controller_three_clicks_estop_and_reset():
 
         ctrl.estop()
         s = wait_for(ctrl, lambda s: s.phase is Phase.ESTOPPED, 10, "the E-stop")
-        time.sleep(0.2)  # the servo settles exponentially within its stopping distance...
-        q0 = ctrl.world.robot.q_true.copy()
+        # the servo settles exponentially within its stopping distance (0.2 s of wall clock is not
+        # always 0.2 s of the simulated robot on a loaded machine: wait for it to come to rest)...
+        q0, deadline = ctrl.world.robot.q_true.copy(), time.monotonic() + 3.0
+        while time.monotonic() < deadline:
+            time.sleep(0.1)
+            q1 = ctrl.world.robot.q_true.copy()
+            if np.max(np.abs(q1 - q0)) < 1e-8:
+                break
+            q0 = q1
         time.sleep(0.3)  # ...then nothing moves by a tenth of the encoder resolution (1 um, 25 urad)
         assert ctrl.world.robot.q_true == pytest.approx(q0, abs=1e-7)
         assert s.elapsed_s is None and s.plan_p is None
