@@ -365,17 +365,22 @@ def _eval_puncture(args) -> dict:
     from rvc.sim.datasets import HELDOUT_SEEDS
     from rvc.sim.sequences import INSERT_SPEED
 
+    if args.tracker_jitter is not None and not args.set:
+        raise ValueError("--tracker-jitter re-centres the crops of a rendered set: give --set D too")
     torch.set_num_threads(args.threads)
     detector = PunctureDetector(Path(args.weights) if args.weights else None)
     if args.set:
         from rvc.perception.puncture_eval import evaluate_puncture_set
 
-        result = {"kind": "puncture", "set": args.set, "crop_centre": "true tip pixel",
-                  **evaluate_puncture_set(detector, Path(args.set))}
+        result = {"kind": "puncture", "set": args.set,
+                  "crop_centre": "true tip pixel" if args.tracker_jitter is None else
+                  f"true tip pixel plus the tracker's scatter (seed {args.tracker_jitter})",
+                  **evaluate_puncture_set(detector, Path(args.set), args.tracker_jitter)}
         z = result["dz_implied_um"] or {"mean": float("nan"), "max": float("nan")}
         d = result["delay_s"] or {"median": float("nan")}
         neg = result["negatives"]
-        print(f"puncture ({args.set}): {result['detected']}/{result['n']} detected, {result['early']} early, "
+        print(f"puncture ({args.set}{', crops with the tracker scatter' if args.tracker_jitter is not None else ''}): "
+              f"{result['detected']}/{result['n']} detected, {result['early']} early, "
               f"{result['missed']} missed; delay median {d['median']:.3f} s; Dz implied mean {z['mean']:.1f} um, "
               f"max {z['max']:.1f} um (paper: 11 / 26)"
               + (f"; fired on {neg['false_fires']} of {neg['n']} insertions that never punctured" if neg["n"] else ""))
@@ -399,6 +404,8 @@ def _eval_puncture(args) -> dict:
 
 
 def _eval(args) -> int:
+    if args.kind != "puncture" and (args.set or args.tracker_jitter is not None):
+        raise ValueError(f"--set and --tracker-jitter score the puncture network, not the {args.kind} detector")
     if args.kind == "puncture":
         result = _eval_puncture(args)
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
@@ -604,6 +611,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "running along the needle, as in a procedure (see rvc dataset tip)")
     e.add_argument("--junction-share", type=float, default=0.0, help="tip: share of those near a vessel junction")
     e.add_argument("--set", default=None, help="puncture: score on this rendered held-out set (rvc dataset puncture --split heldout) instead of rendering fresh sequences")
+    e.add_argument("--tracker-jitter", type=int, default=None, metavar="SEED",
+                   help="puncture --set: crops re-centred off the tip as the tracker's estimate scatters (seeded)")
     e.add_argument("--int8", action="store_true", help="tip: the network quantised to int8 (rvc quantize)")
     e.add_argument("--threads", type=int, default=2)
     e.add_argument("--out", required=True, help="metrics JSON")

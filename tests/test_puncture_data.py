@@ -8,7 +8,7 @@ import torch
 
 from rvc.config import load_scenario
 from rvc.perception.puncture_detector import PunctureDetector, step_period_s
-from rvc.perception.puncture_eval import first_trigger
+from rvc.perception.puncture_eval import TRACKER_JUMP_P, TRACKER_SCATTER_PX, first_trigger, tracker_jitter
 from rvc.perception.puncture_net import CROP, HORIZON, NETWORK_HZ, PunctureNet, crop_around
 from rvc.perception.puncture_train import (PunctureEvent, load_puncture_set, sample_clip, train_puncture,
                                            train_puncture_head)
@@ -146,6 +146,16 @@ def test_scoring_on_a_rendered_set_counts_every_event(weights, tmp_path):
     r = evaluate_puncture_set(PunctureDetector(weights, threshold=1 - 1e-9), tmp_path)
     assert r["missed"] == 1 and r["negatives"] == {"n": 1, "false_fires": 0}
     assert all(row["false_fires"] == 0 for row in r["sweep"] if row["threshold"] == 0.9)
+    again = evaluate_puncture_set(PunctureDetector(weights, threshold=1 - 1e-9), tmp_path, jitter_seed=3)
+    assert again["negatives"] == r["negatives"] and again["n"] == 1  # crops off the tip, the same events scored
+
+
+def test_the_tracker_jitter_scatters_like_the_tracker_and_sometimes_jumps():
+    off = tracker_jitter(20000, np.random.default_rng(0))
+    r = np.hypot(*off.T)
+    assert off.shape == (20000, 2) and abs(np.median(np.abs(off)) / 0.6745 - TRACKER_SCATTER_PX) < 0.15
+    assert 0.5 * TRACKER_JUMP_P < np.mean(r > 6.0) < TRACKER_JUMP_P  # the doubtful frames' jumps (4-10 px)
+    assert np.array_equal(off, tracker_jitter(20000, np.random.default_rng(0)))  # seeded
 
 
 def test_detector_steps_at_7hz_and_reset_forgets(weights):

@@ -39,6 +39,14 @@ def test_compare_refuses_a_folder_that_is_no_campaign(tmp_path, capsys):
     assert "not a campaign folder" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("argv, says", [(["eval", "puncture", "--tracker-jitter", "0"], "give --set D too"),
+                                        (["eval", "tip", "--set", "data/x"], "not the tip detector"),
+                                        (["eval", "contact", "--tracker-jitter", "1"], "not the contact detector")])
+def test_puncture_only_eval_options_are_refused_elsewhere(argv, says, tmp_path, capsys):
+    assert main([*argv, "--out", str(tmp_path / "e.json")]) == 2
+    assert says in capsys.readouterr().err and not (tmp_path / "e.json").exists()
+
+
 @pytest.mark.parametrize("argv", [["dataset", "tip", "--vein-share", "1.5"], ["eval", "tip", "--vein-share", "-0.1"],
                                   ["dataset", "tip", "--junction-share", "2"], ["eval", "tip", "--junction-share", "-1"]])
 def test_a_site_share_outside_0_1_is_refused_before_anything_is_rendered(argv, tmp_path, capsys):

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from rvc.perception.puncture_detector import PunctureDetector
@@ -133,11 +134,31 @@ def _set_score(t: np.ndarray, pt: float, k: int | None, speed: float, dz: float,
             "dz_implied_um": delay * speed * dz * 1e6, "dz_robot_um": None, "dz_tip_um": None}
 
 
-def evaluate_puncture_set(detector: PunctureDetector, folder) -> dict:
+# the tracker's scatter about the true tip, which the run-time crops follow: in the insertions of the
+# campaigns out/trials_s61-s64 the estimate was within 1-3 px of the truth at 0.6-0.9 confidence, and jumped
+# by up to 10 px on doubtful frames
+TRACKER_SCATTER_PX = 1.5
+TRACKER_JUMP_P = 0.05
+TRACKER_JUMP_PX = (4.0, 10.0)
+
+
+def tracker_jitter(n: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, 2) px: where a tracker-centred crop's centre lies off the true tip, frame by frame."""
+    off = rng.normal(0.0, TRACKER_SCATTER_PX, (n, 2))
+    jump = rng.uniform(size=n) < TRACKER_JUMP_P
+    ang = rng.uniform(0, 2 * np.pi, n)
+    off[jump] += rng.uniform(*TRACKER_JUMP_PX, n)[jump, None] * np.stack([np.cos(ang), np.sin(ang)], 1)[jump]
+    return off
+
+
+def evaluate_puncture_set(detector: PunctureDetector, folder, jitter_seed: int | None = None) -> dict:
     """Score on a rendered held-out set (``rvc dataset puncture --split heldout``: 224 px crops on the
     true tip, each event at its own insertion speed): the detector runs from the insertion's first
     frame to the event's end, each crop placed at the centre of a blank frame so it takes that crop
-    back; threshold / consecutive steps are swept over the recorded probabilities."""
+    back; threshold / consecutive steps are swept over the recorded probabilities.  ``jitter_seed``:
+    each crop re-centred off the tip as the run-time tracker's estimate scatters
+    (:func:`tracker_jitter`), as the detector's crops are in a procedure."""
+    rng = None if jitter_seed is None else np.random.default_rng(jitter_seed)
     rows, speeds, sweep_rows = [], [], {(th, c): [] for th in SWEEP_THRESHOLDS for c in SWEEP_CONSECUTIVE}
     for f in sorted(Path(folder).glob("event_*.npz")):
         with np.load(f) as d:
@@ -148,8 +169,11 @@ def evaluate_puncture_set(detector: PunctureDetector, folder) -> dict:
         detector.reset(speed)
         frame = np.zeros((480, 640, 3), np.uint8)
         hit, stepped, probs = None, [], []
+        jitter = None if rng is None else tracker_jitter(len(t), rng)
         for k in range(first, len(t)):
-            frame[128:352, 208:432] = crops[k]
+            frame[128:352, 208:432] = crops[k] if jitter is None else cv2.warpAffine(
+                crops[k], np.float32([[1, 0, -jitter[k, 0]], [0, 1, -jitter[k, 1]]]), crops[k].shape[1::-1],
+                flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
             r = detector.update(Frame(frame, float(t[k])), (320.0, 240.0))
             if r.stepped:
                 stepped.append(k)
