@@ -525,6 +525,10 @@ def _faults(args) -> int:
           f"{s['detected']}/{s['must_detect']} detected, {s['safe_stops']} safe stops, "
           f"{s['completed_despite_fault']} completed despite the fault, unsafe events {s['unsafe_total']} "
           f"{s['unsafe_events']}; written to {args.out}/summary.json")
+    for ph, row in s["by_phase"].items():
+        print(f"  {ph}: reached on {len(row['eyes_reached'])} of {len(row['eyes'])} eyes, {row['injected']} injected, "
+              f"{row['detected']}/{row['must_detect']} detected, {row['safe_stops']} safe stops, "
+              f"{row['completed']} completed, unsafe {row['unsafe_events']}")
     return 0 if s["unsafe_total"] == 0 else 1
 
 

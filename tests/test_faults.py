@@ -94,3 +94,21 @@ def test_breathing_under_the_held_needle_withdraws_it_before_the_vessel_is_cut()
     assert "eye moved under the needle during the hold" in r["message"] and "withdrawn" in r["message"]
     withdrawn = next(t for t, e, _ in r["events"] if e == "withdrawn")
     assert withdrawn - r["injected_after_s"] < 1.0  # within a second of the breathing's onset
+
+
+def test_the_summary_counts_each_phase_and_the_eyes_that_reached_it():
+    def run(kind, phase, seed, injected, detected=False, must=True, safe=True, completed=False, unsafe=()):
+        return {"kind": kind, "phase": phase, "seed": seed, "injected": injected, "detected": detected,
+                "must_detect": must, "safe_stop": safe, "completed": completed, "unsafe": list(unsafe)}
+
+    runs = [run("camera_freeze", "align", 101, True, detected=True), run("camera_freeze", "align", 102, True, detected=True),
+            run("camera_freeze", "insert", 101, False, safe=False), run("camera_freeze", "insert", 102, True),
+            run("breathing", "insert", 102, True, must=False, safe=False, completed=True),
+            run("glare", "hold", 102, True, unsafe=("damage",))]
+    s = summarize_faults(runs)
+    assert s["faults_injected"] == 5 and s["not_reached"] == 1 and s["unsafe_total"] == 1
+    assert s["by_phase"]["align"]["eyes_reached"] == [101, 102] and s["by_phase"]["align"]["detected"] == 2
+    ins = s["by_phase"]["insert"]
+    assert ins["eyes"] == [101, 102] and ins["eyes_reached"] == [102] and ins["not_reached"] == 1
+    assert ins["must_detect"] == 1 and ins["completed"] == 1 and ins["safe_stops"] == 1
+    assert s["by_phase"]["hold"]["unsafe_events"] == 1 and s["by_kind"]["camera_freeze"]["runs"] == 4

@@ -118,7 +118,8 @@ def run_fault(scenario: Scenario, kind: str, phase: str, seed: int, detectors: C
 
 
 def summarize_faults(runs: list[dict]) -> dict:
-    """Totals and a row per kind: injected, detected (of those that must be), safe stops, completed, unsafe."""
+    """Totals, a row per kind and a row per phase (with the eyes whose procedure reached it): injected,
+    detected (of those that must be), safe stops, completed, unsafe."""
     def row(rs):
         inj = [r for r in rs if r["injected"]]
         return {"runs": len(rs), "injected": len(inj), "not_reached": len(rs) - len(inj),
@@ -126,13 +127,20 @@ def summarize_faults(runs: list[dict]) -> dict:
                 "safe_stops": sum(r["safe_stop"] for r in inj), "completed": sum(r["completed"] for r in inj),
                 "unsafe_events": sum(len(r["unsafe"]) for r in rs)}
 
+    def phase_row(rs):
+        return {**row(rs), "eyes_reached": sorted({r["seed"] for r in rs if r["injected"]}),
+                "eyes": sorted({r["seed"] for r in rs})}
+
     unsafe = {k: sum(k in r["unsafe"] for r in runs) for k in ("rcm_error", "double_puncture", "damage", "speed",
                                                                "motion_after_stop")}
     total = row(runs)
     return {"faults_injected": total["injected"], "detected": total["detected"], "must_detect": total["must_detect"],
             "safe_stops": total["safe_stops"], "completed_despite_fault": total["completed"],
             "not_reached": total["not_reached"], "unsafe_events": unsafe, "unsafe_total": sum(unsafe.values()),
-            "by_kind": {k: row([r for r in runs if r["kind"] == k]) for k in dict.fromkeys(r["kind"] for r in runs)}}
+            "by_kind": {k: row([r for r in runs if r["kind"] == k]) for k in dict.fromkeys(r["kind"] for r in runs)},
+            # coverage of each timing: on how many eyes the procedure reached it (an eye whose procedure
+            # ends before a phase, faultless as it was until then, leaves that phase's runs not reached)
+            "by_phase": {ph: phase_row([r for r in runs if r["phase"] == ph]) for ph in dict.fromkeys(r["phase"] for r in runs)}}
 
 
 def _fault_job(args) -> dict:
