@@ -67,3 +67,17 @@ def test_the_goal_moves_with_the_retina_and_sizes_must_match(frame):
     np.testing.assert_allclose(current_goal(st, obs), [304.0, 198.0])
     with pytest.raises(ValueError, match="differs"):
         RetinaMotion(frame).transform(frame[:240])
+
+
+def test_the_image_jump_at_the_tip_is_the_microscopes_shift_or_zoom_not_the_slow_drift():
+    from rvc.procedure.loop import CAMERA_JUMP_PX, image_jump_px
+
+    still = np.eye(2, 3)
+    drift = np.array([[1.0, 0.0, 5.3], [0.0, 1.0, -2.0]])  # the eye has drifted since Start ...
+    breath = drift + np.array([[0.0, 0.0, 0.5], [0.0, 0.0, 0.2]])  # ... and a frame of breathing on
+    assert image_jump_px(drift, breath, (400.0, 300.0)) < CAMERA_JUMP_PX
+    bumped = drift + np.array([[0.0, 0.0, 18.0], [0.0, 0.0, -24.0]])  # a 30 px bump
+    assert image_jump_px(drift, bumped, (400.0, 300.0)) == pytest.approx(30.0)
+    zoom = np.array([[1.2, 0.0, -64.0], [0.0, 1.2, -48.0]])  # x 1.2 about the image centre (320, 240)
+    assert image_jump_px(still, zoom, (420.0, 240.0)) == pytest.approx(20.0)
+    assert image_jump_px(zoom, zoom, (420.0, 240.0)) == pytest.approx(0.0)

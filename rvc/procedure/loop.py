@@ -44,6 +44,17 @@ REST_SPEED_M_S = 30e-6
 REST_WINDOW_S = 0.1  # rest and position judged over this much of the encoder history
 MIN_MOVE_S = 0.15
 MIN_RETINA_INLIERS = 12  # feature matches agreeing with the retina's motion below which it is not trusted
+# the whole image moving this far at the tip from one frame to the next is the microscope (bumped, zoomed), not
+# the eye: breathing moves it by 0.6 px a frame at most (60 um at 0.25 Hz, 175 px/mm)
+CAMERA_JUMP_PX = 4.0
+
+
+def image_jump_px(M_before: np.ndarray, M_now: np.ndarray, px) -> float:
+    """How far the image moved at pixel ``px`` between two retina transforms (2 x 3, each from the
+    frame at Start): the Start-frame point seen at ``px`` before, mapped through the newer one."""
+    A = np.vstack([np.asarray(M_before, float), [0.0, 0.0, 1.0]])
+    start_px = np.linalg.solve(A, [float(px[0]), float(px[1]), 1.0])
+    return float(np.hypot(*(np.asarray(M_now, float) @ start_px - np.asarray(px, float)[:2])))
 
 
 class ProcedureLoop:
@@ -86,6 +97,8 @@ class ProcedureLoop:
         self._solve_ms: float | None = None
         self._retina: RetinaMotion | None = None  # reference: the frame at Start
         self._goal_shift = (0.0, 0.0)
+        self._retina_M: np.ndarray | None = None  # the last trusted retina transform (2 x 3)
+        self._image_jump: float | None = None  # px at the tip between the last two trusted transforms
         self._read()
 
     # ------------------------------------------------------------ operator API
@@ -262,7 +275,7 @@ class ProcedureLoop:
         self._ncc = self.contact_detector.update(frame.image, crop_px) if (  # a cover is no contact
             self.state.contact_armed and phase in (nav.Phase.ALIGN, nav.Phase.LOWER) and not self._cover) else None
         self._puncture = self.puncture_detector.update(frame, crop_px) if inserting else None
-        self._track_retina(frame, request)
+        self._track_retina(frame, request, crop_px)
         if phase in (nav.Phase.INSERT, nav.Phase.PUNCTURE, nav.Phase.HOLD):  # the needle in the tissue
             self._focus = self.focus_watch.update(frame.image)
         else:
@@ -302,20 +315,31 @@ class ProcedureLoop:
         self.records.append(record)
         return record
 
-    def _track_retina(self, frame, request: str | None) -> None:
+    def _track_retina(self, frame, request: str | None, tip_px) -> None:
         """Goal re-registration: where the retina's image motion since the frame at Start has
         carried the clicked goal, as a shift of it (a transform few features agree with keeps
-        the last good shift)."""
+        the last good shift).  A jump of the whole image at the tip (:data:`CAMERA_JUMP_PX`) is
+        the microscope's: the needle's image jumped with it, so the tip-motion cues start their
+        references again (fault campaign, session 15: a zoom and a bump struck as the insertion
+        began moved the estimate ahead of the retreat cue's reference, which then never saw the
+        tip fall back into the vein: two double punctures)."""
         phase = self.state.phase
+        self._image_jump = None
         if request == "start" and phase is nav.Phase.READY:
-            self._retina, self._goal_shift = RetinaMotion(frame.image), (0.0, 0.0)
+            self._retina, self._goal_shift, self._retina_M = RetinaMotion(frame.image), (0.0, 0.0), None
         elif phase in (nav.Phase.IDLE, nav.Phase.READY):
-            self._retina, self._goal_shift = None, (0.0, 0.0)
+            self._retina, self._goal_shift, self._retina_M = None, (0.0, 0.0), None
         elif self._retina is not None and self.state.goal_px is not None:
             motion = self._retina.transform(frame.image)
             if motion.inliers >= MIN_RETINA_INLIERS:
                 u, v = motion.apply(self.state.goal_px)
                 self._goal_shift = (u - self.state.goal_px[0], v - self.state.goal_px[1])
+                if self._retina_M is not None:
+                    self._image_jump = image_jump_px(self._retina_M, motion.M, tip_px)
+                    if self._image_jump >= CAMERA_JUMP_PX:
+                        self.slide_detector.reset()
+                        self.retreat_detector.reset()
+                self._retina_M = motion.M
 
     def _stop_motion(self) -> None:
         self.plan = None
@@ -366,6 +390,7 @@ class ProcedureLoop:
             "puncture_probability": None if self._puncture is None else self._puncture.probability,
             "tip_retreat_px": None if self._retreat is None else self._retreat.retreat_px,
             "focus_change": None if self._focus is None else self._focus.change,
+            "image_jump_px": self._image_jump,
             "q": js.q.tolist(),
             "tip_m": pose.translation.tolist(),
             "rcm_error_um": None if rcm is None else rcm * 1e6,
