@@ -70,7 +70,8 @@ def test_the_goal_moves_with_the_retina_and_sizes_must_match(frame):
 
 
 def test_the_image_jump_at_the_tip_is_the_microscopes_shift_or_zoom_not_the_slow_drift():
-    from rvc.procedure.loop import CAMERA_JUMP_PX, image_jump_px
+    from rvc.perception.retina_motion import image_jump_px
+    from rvc.procedure.loop import CAMERA_JUMP_PX
 
     still = np.eye(2, 3)
     drift = np.array([[1.0, 0.0, 5.3], [0.0, 1.0, -2.0]])  # the eye has drifted since Start ...

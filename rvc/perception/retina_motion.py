@@ -71,3 +71,10 @@ class RetinaMotion:
         if M is None:
             return none
         return RetinaTransform(M, int(inliers.sum()))
+
+
+def image_jump_px(M_before: np.ndarray, M_now: np.ndarray, px) -> float:
+    """How far the image moved at pixel ``px`` between two retina transforms (2 x 3, each from the
+    frame at Start): the Start-frame point seen at ``px`` before, mapped through the newer one."""
+    start_px = cv2.invertAffineTransform(np.asarray(M_before, float)) @ [float(px[0]), float(px[1]), 1.0]
+    return float(np.hypot(*(np.asarray(M_now, float) @ [*start_px, 1.0] - np.asarray(px, float)[:2])))

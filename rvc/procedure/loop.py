@@ -32,7 +32,7 @@ from rvc.control.tracker import TrajectoryTracker
 from rvc.interfaces import ContactDetector, Microscope, PunctureDetector, Robot, TipDetector
 from rvc.perception.focus_watch import FocusWatch
 from rvc.perception.tip_cover import tip_cover
-from rvc.perception.retina_motion import RetinaMotion
+from rvc.perception.retina_motion import RetinaMotion, image_jump_px
 from rvc.perception.tip_motion import CONTACT_WINDOW_M, TipRetreat, UnexplainedTipMotion
 from rvc.procedure import navigation as nav
 from rvc.procedure.safety import SafetyLimits, SafetyMonitor
@@ -47,14 +47,6 @@ MIN_RETINA_INLIERS = 12  # feature matches agreeing with the retina's motion bel
 # the whole image moving this far at the tip from one frame to the next is the microscope (bumped, zoomed), not
 # the eye: breathing moves it by 0.6 px a frame at most (60 um at 0.25 Hz, 175 px/mm)
 CAMERA_JUMP_PX = 4.0
-
-
-def image_jump_px(M_before: np.ndarray, M_now: np.ndarray, px) -> float:
-    """How far the image moved at pixel ``px`` between two retina transforms (2 x 3, each from the
-    frame at Start): the Start-frame point seen at ``px`` before, mapped through the newer one."""
-    A = np.vstack([np.asarray(M_before, float), [0.0, 0.0, 1.0]])
-    start_px = np.linalg.solve(A, [float(px[0]), float(px[1]), 1.0])
-    return float(np.hypot(*(np.asarray(M_now, float) @ start_px - np.asarray(px, float)[:2])))
 
 
 class ProcedureLoop:
