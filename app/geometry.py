@@ -9,6 +9,8 @@ right/bottom edge at width/height (the convention of ``ProcedureLoop.set_goal``)
 
 from __future__ import annotations
 
+import json
+import struct
 from dataclasses import dataclass
 
 import numpy as np
@@ -85,32 +87,40 @@ def scene_to_screen(point, position, wxyz, fov_rad: float, aspect: float) -> tup
     return float((p[0] / p[2] / (t * aspect) + 1) / 2), float((p[1] / p[2] / t + 1) / 2)
 
 
-def vessel_ribbons(eye, kind: str, half_width_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """One triangle mesh (vertices in scene units, faces) for every vessel of ``kind`` inside the
-    square patch of half-width ``half_width_m`` about the eye's centre: a flat ribbon along each
-    centreline as wide as the vessel, at the height of its top.  One mesh per kind keeps the
-    browser's draw calls to two however many vessels there are (a line node per vessel cost the
-    software-rendered page two thirds of its frame rate)."""
-    verts, faces, n = [], [], 0
-    for v in eye.vessels:
-        if v.kind != kind or len(v.xy) < 2:
-            continue
-        inside = np.all(np.abs(v.xy - eye.center_xy) < half_width_m, axis=1)
-        tangent = np.gradient(v.xy, axis=0)
-        tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
-        normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1) * v.radius[:, None]
-        z = np.array([eye.vessel_center_z(p, r) + r for p, r in zip(v.xy, v.radius)])
-        # runs of consecutive points inside the patch
-        edges = np.flatnonzero(np.diff(np.r_[0, inside.astype(int), 0]))
-        for a, b in zip(edges[::2], edges[1::2]):
-            if b - a < 2:
-                continue
-            left = np.column_stack([v.xy[a:b] + normal[a:b], z[a:b]])
-            right = np.column_stack([v.xy[a:b] - normal[a:b], z[a:b]])
-            verts.append(np.stack([left, right], axis=1).reshape(-1, 3))  # left_i at 2i, right_i at 2i + 1
-            i = n + 2 * np.arange(b - a - 1)
-            faces.append(np.concatenate([np.stack([i, i + 1, i + 2], 1), np.stack([i + 1, i + 3, i + 2], 1)]))
-            n += 2 * (b - a)
-    if not verts:
-        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
-    return np.concatenate(verts) * MM, np.concatenate(faces)
+def retina_patch_mesh(eye, texture, half_width_m: float, grid: int = 41, texels: int = 1024):
+    """The retina cup of ``eye`` over the square patch of half-width ``half_width_m`` about its
+    centre (clipped to the painted ``texture``, a :class:`rvc.sim.retina_texture.RetinaTexture`) as
+    one trimesh in scene units: a ``grid`` x ``grid`` height field on :meth:`Eye.retina_z`, textured
+    with the retina the microscope images (``texels`` square), so the vessels in 3-D are the feed's."""
+    import cv2
+    import trimesh
+    from PIL import Image
+
+    tex_rgb = texture.rgb
+    lo = np.maximum(eye.center_xy - half_width_m, texture.origin_xy)
+    hi = np.minimum(eye.center_xy + half_width_m, texture.origin_xy + np.array(tex_rgb.shape[1::-1]) * texture.texel_m)
+    (j0, i0), (j1, i1) = (np.round((c - texture.origin_xy) / texture.texel_m).astype(int) for c in (lo, hi))
+    crop = cv2.resize(tex_rgb[i0:i1, j0:j1], (texels, texels), interpolation=cv2.INTER_AREA)
+    x, y = np.meshgrid(np.linspace(lo[0], hi[0], grid), np.linspace(lo[1], hi[1], grid))
+    verts = np.stack([x, y, eye.retina_z(x, y)], axis=-1).reshape(-1, 3) * MM
+    u, v = np.meshgrid(np.linspace(0.0, 1.0, grid), np.linspace(1.0, 0.0, grid))  # texture row 0 is the lowest y
+    i = np.arange(grid - 1)[:, None] * grid + np.arange(grid - 1)[None, :]
+    faces = np.concatenate([np.stack([i, i + 1, i + grid], -1), np.stack([i + 1, i + grid + 1, i + grid], -1)])
+    visual = trimesh.visual.TextureVisuals(uv=np.stack([u, v], -1).reshape(-1, 2), image=Image.fromarray(crop))
+    return trimesh.Trimesh(verts, faces.reshape(-1, 3), visual=visual, process=False)
+
+
+def unlit_glb(mesh) -> bytes:
+    """``mesh`` (trimesh) as binary glTF whose materials are ``KHR_materials_unlit``: three.js then
+    draws them with a basic material, which software-rendered (SwiftShader) pages fill at about
+    twice the rate of lit ones."""
+    glb = mesh.export(file_type="glb")
+    (n_json,) = struct.unpack_from("<I", glb, 12)  # header (12 bytes), then the JSON chunk's length and type
+    doc = json.loads(glb[20:20 + n_json])
+    for material in doc.get("materials", []):
+        material.setdefault("extensions", {})["KHR_materials_unlit"] = {}
+    doc.setdefault("extensionsUsed", []).append("KHR_materials_unlit")
+    js = json.dumps(doc, separators=(",", ":")).encode()
+    js += b" " * (-len(js) % 4)  # chunks are 4-byte aligned, JSON padded with spaces
+    rest = glb[20 + n_json:]
+    return struct.pack("<III", 0x46546C67, 2, 20 + len(js) + len(rest)) + struct.pack("<II", len(js), 0x4E4F534A) + js + rest

@@ -26,12 +26,11 @@ import viser
 import viser.transforms as vtf
 
 from app.controller import Controller, Snapshot
-from app.geometry import MM, ImagePlane, ray_to_pixel, tilted_rotation, vessel_ribbons
+from app.geometry import MM, ImagePlane, ray_to_pixel, retina_patch_mesh, tilted_rotation, unlit_glb
 from app.overlay import draw_overlay
 from rvc.perception.goal_check import goal_warnings
 from rvc.procedure.navigation import ACTIVE, Phase
 from rvc.robot.kinematics import urdf_xml
-from rvc.sim.eye import ARTERY, VEIN
 from rvc.trials.campaign import real_detectors
 
 RCM_LIMIT_UM = 22.0  # paper: largest RCM error over the trials
@@ -179,7 +178,7 @@ class Console:
                                  cast_shadow=False, receive_shadow=False,
                                  wxyz=vtf.SO3.from_matrix(FEED.rotation).wxyz, position=FEED.center)
         self.feed.on_click(self._on_feed_click)
-        self._add_eye(world.eye)
+        self._add_eye(world)
         urdf = yourdfpy.URDF.load(io.StringIO(scaled_urdf(urdf_xml(), MM)))
         self.robot = ViserUrdf(self.server, urdf, root_node_name="/robot", mesh_color_override=(0.75, 0.78, 0.82))
         self._q_scale = np.where(world.kin.prismatic, MM, 1.0)
@@ -201,21 +200,11 @@ class Console:
         cam.look_at = LOOK_AT
         cam.position = LOOK_AT - VIEWS["Both"][1] * FEED.rotation[:, 2]
 
-    def _add_eye(self, eye) -> None:
-        """The retina patch under the microscope and its vessels, in mm."""
-        sc, c = self.server.scene, eye.center_xy
-        g = np.linspace(-PATCH_MM, PATCH_MM, 41) * 1e-3
-        x, y = np.meshgrid(c[0] + g, c[1] + g)
-        verts = np.stack([x, y, eye.retina_z(x, y)], axis=-1).reshape(-1, 3) * MM
-        n = len(g)
-        i = np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None, :]
-        faces = np.concatenate([np.stack([i, i + 1, i + n], -1), np.stack([i + 1, i + n + 1, i + n], -1)])
-        faces = faces.reshape(-1, 3)
-        sc.add_mesh_simple("/eye/retina", verts, faces, color=(0.93, 0.62, 0.45), side="double")
-        for kind, colour in ((VEIN, (0.45, 0.05, 0.1)), (ARTERY, (0.9, 0.15, 0.15))):
-            verts, faces = vessel_ribbons(eye, kind, PATCH_MM * 1e-3)
-            if len(faces):
-                sc.add_mesh_simple(f"/eye/{kind}s", verts, faces, color=colour, side="double")
+    def _add_eye(self, world) -> None:
+        """The retina cup under the microscope, painted with the retina the microscope images (unlit:
+        the lit mesh halved a software-rendered page's frame rate)."""
+        mesh = retina_patch_mesh(world.eye, world.renderer.tex, PATCH_MM * 1e-3)
+        self.server.scene.add_glb("/eye/retina", unlit_glb(mesh), cast_shadow=False, receive_shadow=False)
 
     def _update_scene(self, s: Snapshot) -> None:
         self.robot.update_cfg(s.q * self._q_scale)

@@ -8,7 +8,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from app.geometry import MM, ImagePlane, ray_to_pixel, scene_to_screen, screen_ray, tilted_rotation, vessel_ribbons
+from app.geometry import MM, ImagePlane, ray_to_pixel, scene_to_screen, retina_patch_mesh, screen_ray, tilted_rotation, unlit_glb
 from app.overlay import draw_overlay, path_pixels
 from app.server import FEED, ConsoleError, check_host, check_port_free, scaled_urdf
 from rvc.cli import build_parser, main
@@ -139,22 +139,45 @@ def test_feed_rate_is_checked(capsys):
     assert "--feed-fps must be in 1..120" in capsys.readouterr().err
 
 
-def test_vessel_ribbons_are_as_wide_as_the_vessels_and_stay_in_the_patch():
+def test_the_retina_patch_lies_on_the_cup_and_shows_the_microscopes_texture():
     from rvc.config import load_scenario
-    from rvc.sim.eye import ARTERY, VEIN, Eye
+    from rvc.sim.world import SimWorld
 
-    sc = load_scenario(None)
-    eye = Eye(sc.eye, sc.seed)
+    world = SimWorld(load_scenario(None))
+    eye, tex = world.eye, world.renderer.tex
     half = 1.5e-3
-    for kind in (VEIN, ARTERY):
-        verts, faces = vessel_ribbons(eye, kind, half)
-        assert len(faces) and faces.max() < len(verts)
-        left, right = verts[0::2] / MM, verts[1::2] / MM  # the two edges at each centreline point
-        mid = (left + right) / 2
-        assert np.all(np.abs(mid[:, :2] - eye.center_xy) < half)
-        hits = [eye.nearest_vessel(m[:2], kind) for m in mid]
-        on_centre = np.array([h.distance < 1e-9 for h in hits])
-        width_ok = np.array([abs(np.linalg.norm(a[:2] - b[:2]) - 2 * h.radius) < 1e-9 for a, b, h in zip(left, right, hits)])
-        top_ok = np.array([abs(m[2] - eye.vessel_center_z(h.point, h.radius) - h.radius) < 1e-9 for m, h in zip(mid, hits)])
-        # where two vessels cross, the nearest centreline may be the other one's: nearly every point matches
-        assert on_centre.mean() > 0.97 and width_ok[on_centre].mean() > 0.97 and top_ok[on_centre].mean() > 0.97
+    mesh = retina_patch_mesh(eye, tex, half, grid=21, texels=512)
+    xyz = mesh.vertices / MM
+    assert np.all(np.abs(xyz[:, :2] - eye.center_xy) <= half + 1e-12)
+    assert np.allclose(xyz[:, 2], eye.retina_z(xyz[:, 0], xyz[:, 1]))
+    # the texel a vertex's UV picks in the mesh's image is the painted texture at that vertex
+    image = np.asarray(mesh.visual.material.image)
+    uv = mesh.visual.uv
+    rows = np.clip(((1 - uv[:, 1]) * image.shape[0]).astype(int), 0, image.shape[0] - 1)
+    cols = np.clip((uv[:, 0] * image.shape[1]).astype(int), 0, image.shape[1] - 1)
+    ti, tj = (np.round((xyz[:, 1::-1] - tex.origin_xy[::-1]) / tex.texel_m).astype(int)).T
+    ti, tj = np.clip(ti, 0, tex.rgb.shape[0] - 1), np.clip(tj, 0, tex.rgb.shape[1] - 1)
+    err = np.abs(image[rows, cols].astype(float) - tex.rgb[ti, tj].astype(float)).mean(axis=1)
+    assert np.median(err) < 12, np.median(err)  # area-averaged texels against single ones
+
+
+def test_unlit_glb_marks_every_material_unlit_and_stays_loadable():
+    import io
+    import json
+    import struct
+
+    import trimesh
+    from PIL import Image
+
+    box = trimesh.creation.box(extents=(1, 2, 3))
+    box.visual = trimesh.visual.TextureVisuals(uv=box.vertices[:, :2] % 1, image=Image.new("RGB", (4, 4)))
+    glb = unlit_glb(box)
+    magic, version, length = struct.unpack_from("<III", glb)
+    assert (magic, version, length) == (0x46546C67, 2, len(glb))
+    n, kind = struct.unpack_from("<II", glb, 12)
+    doc = json.loads(glb[20:20 + n])
+    assert kind == 0x4E4F534A and n % 4 == 0
+    assert "KHR_materials_unlit" in doc["extensionsUsed"]
+    assert doc["materials"] and all("KHR_materials_unlit" in m["extensions"] for m in doc["materials"])
+    back = trimesh.load(io.BytesIO(glb), file_type="glb", force="mesh")
+    assert np.allclose(back.extents, (1, 2, 3))
