@@ -293,6 +293,18 @@ def test_mpc_lowering_queues_the_next_step_before_the_last_ends():
     assert c.motion == "move" and c.waypoint[2] == pytest.approx(z_wp - params.eta_m)
 
 
+def test_mpc_lowering_goes_on_from_where_a_tip_unseen_stop_left_the_robot():
+    params = dataclasses.replace(P, mpc=True)
+    s, _ = run(nav.step(ready(), obs(0.0, request="start"), params)[0], [obs(0.1), obs(0.2)], params)
+    z_wp = s.waypoint[2]
+    s, c = nav.step(s, obs(0.3, px=None, xyz=(0, 0, z_wp + 30e-6), motion_done=False), params)
+    assert s.phase is Phase.LOWER and c.motion == "stop" and s.waypoint is None
+    # seen again, the robot at rest 30 um above the old waypoint: the next step starts from here
+    s, cmds = run(s, [obs(t, xyz=(0, 0, z_wp + 30e-6)) for t in (0.33, 0.36, 0.4)], params)
+    moves = [c for c in cmds if c.motion == "move"]
+    assert moves and moves[0].waypoint[2] == pytest.approx(z_wp + 30e-6 - params.eta_m)
+
+
 def test_an_alignment_that_overshoots_the_goal_halves_its_steps():
     """A Jacobian three times too small in u makes every step overshoot; each settled error that points
     back past the goal halves the step, down to min_servo_gain, so the alignment converges."""

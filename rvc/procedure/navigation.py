@@ -293,12 +293,16 @@ def _under(obs: Observation) -> str:
 
 
 def _servoing_tip(state: NavState, obs: Observation, params: ProcedureParams):
-    """The tip pixel for servoing, or an abort/stop when it is lost."""
+    """The tip pixel for servoing, or an abort/stop when it is lost.  The stop ends the move in
+    flight (no waypoint): the MPC lowering queues its next step from where the robot stopped, not
+    from a waypoint it is no longer going to (it waited there 16 s, pressed on the tissue, in a
+    session-16 campaign trial until the vessel gave way under it)."""
     px = _tip_px(obs, params)
     if px is None:
         if obs.t - (state.tip_seen_t if state.tip_seen_t is not None else obs.t) > params.tip_lost_s:
             return None, abort(state, obs.t, f"needle tip lost for more than {params.tip_lost_s:.1f} s{_under(obs)}")
-        return None, (dataclasses.replace(state, message=f"tip not seen{_under(obs)}: holding"), Command("stop"))
+        return None, (dataclasses.replace(state, waypoint=None, message=f"tip not seen{_under(obs)}: holding"),
+                      Command("stop"))
     return px, None
 
 
