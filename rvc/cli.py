@@ -493,7 +493,7 @@ def _trials(args) -> int:
         raise ValueError("--eyes, --per-eye and --jobs must be at least 1")
     mpc = "none" if args.no_mpc else "all" if args.mpc else "paper"
     s = run_campaign(load_scenario(args.scenario), args.eyes, args.per_eye, mpc, args.jobs, Path(args.out), args.mode,
-                     int8=args.int8)
+                     int8=args.int8, network_stops=args.network_stops)
     fmt = lambda d: "-" if d is None else f"mean {d['mean']:.1f}, max {d['max']:.1f}"  # noqa: E731
     print(f"{s['n_success']}/{s['n_trials']} success, {s['double_punctures']} double punctures, {s['aborted']} aborted; "
           f"xy error um {fmt(s['xy_error_um'])} (paper 9 / 16); RCM error um {fmt(s['rcm_error_um'])} (paper max 22); "
@@ -652,6 +652,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--mpc", action="store_true", help="every trial with MPC (default: the first half without)")
     c.add_argument("--jobs", type=int, default=1, help="eyes run in parallel processes")
     c.add_argument("--int8", action="store_true", help="the tip network quantised to int8 (faster; models/tip_net.md)")
+    c.add_argument("--network-stops", action="store_true",
+                   help="the puncture network's fire ends the insertion, as in the paper (default: it advises; the "
+                        "tip-retreat cue and the insertion cap end it)")
     c.add_argument("--out", required=True)
     c.set_defaults(func=_trials)
 

@@ -57,7 +57,11 @@ class ContactDetector(Protocol):
 
 
 class PunctureDetector(Protocol):
-    """Vein puncture from video (paper: recurrent CNN puncture detection)."""
+    """Vein puncture from video (paper: recurrent CNN puncture detection).  ``stops_insertion``:
+    whether its fire ends the insertion, or only shows and logs its probability (the tip-retreat
+    cue and the insertion cap end it then)."""
+
+    stops_insertion: bool
 
     def update(self, frame: Frame, tip_px) -> object:
         """A reading with ``probability`` (None between network steps) and ``punctured``."""

@@ -40,6 +40,20 @@ def test_back_to_back_procedures_end_in_hold_with_the_tip_in_the_lumen(tmp_path)
     assert np.allclose(again[0]["telemetry"][-1]["q"], trials[0]["telemetry"][-1]["q"])
 
 
+@pytest.mark.slow
+def test_an_advisory_puncture_detector_is_shown_but_the_insertion_ends_on_the_other_cues():
+    def advisory(world):
+        tip, contact, puncture = oracle_detectors(world)
+        puncture.stops_insertion = False
+        return tip, contact, puncture
+
+    (t,) = run_eye(load_scenario(), eye=0, per_eye=1, mpc_from=0, detectors=advisory)
+    # the oracle tip never falls back into the vein, so nothing but the cap ends this insertion
+    assert t["outcome"] == "aborted" and "insertion cap" in t["message"], t["message"]
+    inserting = [r for r in t["telemetry"] if r["phase"] == "insert"]
+    assert max(r["puncture_probability"] or 0.0 for r in inserting) == 1.0  # its fire was logged
+
+
 class _BrokenTip:
     def detect(self, frame):
         raise ValueError("weights gave NaN")

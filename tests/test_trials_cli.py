@@ -89,3 +89,15 @@ def test_procedure_frames_are_labelled_with_the_true_tip(tmp_path):
     assert {r["phase"] for r in rows} >= {"align", "lower"}
     image = cv2.imread(str(out / rows[0]["file"]))
     assert image.shape == (480, 640, 3)
+
+
+def test_the_puncture_network_advises_unless_the_campaign_asks_it_to_stop_insertions():
+    from rvc.cli import build_parser
+    from rvc.sim.world import SimWorld
+    from rvc.trials.campaign import real_detectors
+
+    world = SimWorld(load_scenario(), render=False)
+    assert not real_detectors(world)[2].stops_insertion
+    assert real_detectors(world, network_stops=True)[2].stops_insertion
+    assert build_parser().parse_args(["trials", "--network-stops", "--out", "x"]).network_stops
+    assert not build_parser().parse_args(["trials", "--out", "x"]).network_stops

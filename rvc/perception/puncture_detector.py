@@ -53,13 +53,19 @@ class PunctureReading:
 
 class PunctureDetector:
     def __init__(self, weights: Path | None = None, threshold: float = 0.7, consecutive: int = 1,
-                 bf16: bool | None = None):
+                 bf16: bool | None = None, stops_insertion: bool = False):
+        """``stops_insertion``: whether a fire ends the insertion (the paper's system) or only shows and
+        logs the probability.  Off by default: the shipped network's probability climbs with the
+        insertion's time, and on eight eyes (session 16, `rvc trials --eyes 8 --per-eye 6`) its fire
+        came first in 10 insertions, 8 of them in free space after a false contact; advisory, 32 / 48
+        against 29 / 48 (its stops outside the lumen became 3 holds in the lumen, caught by the
+        tip-retreat cue, and 6 insertion caps: explained stops instead of holds claiming a puncture)."""
         if not 0.0 < threshold < 1.0:
             raise ValueError(f"threshold must be in (0, 1), got {threshold!r}")
         if consecutive < 1:
             raise ValueError(f"consecutive must be >= 1, got {consecutive!r}")
         self.net = load_weights(PunctureNet(), weights or DEFAULT_WEIGHTS).for_inference(bf16)
-        self.threshold, self.consecutive = threshold, consecutive
+        self.threshold, self.consecutive, self.stops_insertion = threshold, consecutive, bool(stops_insertion)
         self.reset()
 
     def reset(self, insert_speed_m_s: float | None = None) -> None:

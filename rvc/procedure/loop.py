@@ -289,7 +289,8 @@ class ProcedureLoop:
             contact=bool(self._ncc is not None and self._ncc.contact),
             ncc_drop=None if self._ncc is None else self._ncc.drop, tip_cover=self._cover,
             slide_contact=bool(self._slide is not None and self._slide.fired),
-            puncture=bool(self._puncture is not None and self._puncture.punctured),
+            puncture=bool(self._puncture is not None and self._puncture.punctured
+                          and self.puncture_detector.stops_insertion),
             retreat_puncture=bool(self._retreat is not None and self._retreat.fired),
             motion_done=self._motion_done(), request=request, goal_shift_px=self._goal_shift,
             focus_change=None if self._focus is None else self._focus.change,

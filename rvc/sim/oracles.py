@@ -63,7 +63,9 @@ class OracleContactDetector:
 
 
 class OraclePunctureDetector:
-    """Fires on the first frame exposed after the true puncture."""
+    """Fires on the first frame exposed after the true puncture; its fire ends the insertion."""
+
+    stops_insertion = True
 
     def __init__(self, world: SimWorld):
         self.world = world

@@ -38,15 +38,16 @@ CLICK_MIN_COS = (0.7, 0.5)  # a clicked vein runs within 45 degrees of the needl
 NO_MPC_PARAMS = dict(mpc=False, align_speed_m_s=0.25e-3, lower_speed_m_s=0.1e-3)
 
 
-def real_detectors(world: SimWorld, int8: bool = False):
+def real_detectors(world: SimWorld, int8: bool = False, network_stops: bool = False):
     """The shipped perception: tip network (``int8``: quantised, models/tip_net.md), NCC contact detector
-    (tuned card), puncture network."""
+    (tuned card), puncture network (``network_stops``: its fire ends the insertion; otherwise it advises)."""
     from rvc.perception.contact import NccContactDetector
     from rvc.perception.puncture_detector import PunctureDetector
     from rvc.perception.tip_detector import TipDetector
 
     card = json.loads((Path(__file__).resolve().parents[2] / "models" / "contact_ncc.json").read_text())
-    return (TipDetector(reacquire_below=0.05, int8=int8), NccContactDetector(card["gamma"], card["template_px"], card["roi_px"]), PunctureDetector())
+    return (TipDetector(reacquire_below=0.05, int8=int8), NccContactDetector(card["gamma"], card["template_px"], card["roi_px"]),
+            PunctureDetector(stops_insertion=network_stops))
 
 
 def simulated_click(world: SimWorld, rng: np.random.Generator,
@@ -358,11 +359,12 @@ def write_campaign(trials: list[dict], summary: dict, out: Path) -> None:
 
 
 def _eye_job(args):
-    scenario, eye, per_eye, mpc_from, threads, mode, video_dir, int8 = args
+    scenario, eye, per_eye, mpc_from, threads, mode, video_dir, int8, network_stops = args
     import torch
 
     torch.set_num_threads(threads)
-    return run_eye(scenario, eye, per_eye, mpc_from, functools.partial(real_detectors, int8=int8), progress=_print_trial,
+    return run_eye(scenario, eye, per_eye, mpc_from,
+                   functools.partial(real_detectors, int8=int8, network_stops=network_stops), progress=_print_trial,
                    mode=mode, video_dir=video_dir)
 
 
@@ -376,15 +378,16 @@ def _print_trial(r: dict) -> None:
 
 
 def run_campaign(scenario: Scenario, eyes: int, per_eye: int, mpc: str, jobs: int, out: Path,
-                 mode: str = "autonomous", int8: bool = False) -> dict:
+                 mode: str = "autonomous", int8: bool = False, network_stops: bool = False) -> dict:
     """``mpc``: ``paper`` (first half without MPC), ``all`` or ``none``; ``mode``: autonomous, assisted, freehand;
-    ``int8``: the tip network quantised."""
+    ``int8``: the tip network quantised; ``network_stops``: the puncture network's fire ends insertions."""
     n = eyes * per_eye
     mpc_from = {"paper": n // 2, "all": 0, "none": n}[mpc]
     wall0 = time.perf_counter()
     video_dir = Path(out) / "recordings"
     video_dir.mkdir(parents=True, exist_ok=True)
-    jobs_args = [(scenario, e, per_eye, mpc_from, max(1, 2 // max(jobs, 1)), mode, video_dir, int8) for e in range(eyes)]
+    jobs_args = [(scenario, e, per_eye, mpc_from, max(1, 2 // max(jobs, 1)), mode, video_dir, int8,
+                  network_stops) for e in range(eyes)]
     if jobs > 1:
         import multiprocessing as mp
 
