@@ -6,7 +6,7 @@ import torch
 from torch import nn
 
 from rvc.perception.puncture_net import CROP, PunctureNet
-from rvc.perception.tip_net import TipNet, bf16_supported, decode, for_inference
+from rvc.perception.tip_net import TipNet, bf16_supported, for_inference
 
 
 def _with_trained_norms(net: nn.Module) -> nn.Module:
@@ -45,16 +45,23 @@ def test_fused_puncture_steps_match_the_original():
 
 
 @pytest.mark.skipif(not bf16_supported(), reason="this CPU has no native bfloat16")
-def test_bf16_tip_net_finds_the_same_peak():
-    """bfloat16 keeps 8 bits of mantissa: the map differs by rounding, its peak (the tip) does not move."""
-    torch.manual_seed(0)
-    net = _with_trained_norms(TipNet())
-    fast = for_inference(net, bf16=True)
-    x = torch.rand(2, 3, 128, 128)
-    x[:, :, 60:64, 70:74] = 1.0  # a bright spot, so the map has a clear peak
-    with torch.inference_mode():
-        ref, out = decode(net(x)), decode(fast(x.contiguous(memory_format=torch.channels_last)))
-    assert out[0].u == pytest.approx(ref[0].u, abs=0.5) and out[0].v == pytest.approx(ref[0].v, abs=0.5)
+def test_bf16_tip_net_finds_the_same_tip():
+    """bfloat16 keeps 8 bits of mantissa: the shipped network's map differs by rounding, the tip it
+    finds on held-out frames does not move.  (An untrained network's nearly flat map made a poor
+    test: on an AVX-512 BF16 CPU without AMX rounding moved its peak from one end of the crop to
+    the other.)"""
+    import numpy as np
+
+    from rvc.config import load_scenario
+    from rvc.perception.tip_detector import DEFAULT_WEIGHTS, TipDetector
+    from rvc.sim.datasets import HELDOUT_SEEDS, tip_samples
+    from rvc.types import Frame
+
+    f32, b16 = TipDetector(DEFAULT_WEIGHTS, bf16=False), TipDetector(DEFAULT_WEIGHTS, bf16=True)
+    assert (f32.precision, b16.precision) == ("float32", "bfloat16")
+    for image, (u, v), _ in tip_samples(load_scenario(), 6, HELDOUT_SEEDS, start=5):
+        a, b = (d.track(Frame(image, 0.0), (u + 7, v - 5)) for d in (f32, b16))
+        assert np.hypot(a.u - b.u, a.v - b.v) < 0.25 and abs(a.confidence - b.confidence) < 0.05, (a, b)
 
 
 def test_int8_tip_net_follows_the_float_map_and_its_ranges_round_trip(tmp_path):
