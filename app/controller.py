@@ -118,6 +118,7 @@ class Controller(SnapshotThread):
         self._J_change: float | None = None
         self._error: str | None = None
         self.gamma = getattr(contact, "gamma", self.loop.params.gamma)  # the NCC card's threshold, if it has one
+        self.puncture_stops = puncture.stops_insertion  # False: the puncture network only advises
         self.min_tip_confidence = self.loop.params.min_tip_confidence
         self._seq = 0
         self._init_thread("rvc-controller", self._make_snapshot(None))

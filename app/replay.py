@@ -66,6 +66,7 @@ class ReplayController(SnapshotThread):
         self.frames = self._read_video(Path(recording).with_suffix(".mp4"))
         self.min_tip_confidence = ProcedureParams().min_tip_confidence
         self.gamma = ProcedureParams().gamma
+        self.puncture_stops = None  # not recorded
         self._seq = 0
         self._rcm = self._rcm_point()
         active = [r["phase"] in PROCEDURE_NAMES for r in self.rows]

@@ -434,7 +434,7 @@ class Console:
             disabled = not allowed[key] or (not owner and key not in ("stop", "estop"))
             if button.disabled != disabled:
                 button.disabled = disabled
-        html = readout_html(s, self.controller.gamma, self.feed_frames, self.click_ms)
+        html = readout_html(s, self.controller.gamma, self.feed_frames, self.click_ms, self.controller.puncture_stops)
         if p.readout.content != html:
             p.readout.content = html
 
@@ -486,8 +486,10 @@ def _fmt(value, spec: str, unit: str = "") -> str:
     return "-" if value is None else f"{value:{spec}}{unit}"
 
 
-def readout_html(s: Snapshot, gamma: float, frames: int, click_ms: float | None) -> str:
-    """The readout panel: state, RCM error large and coloured against its limit, servo, NCC, puncture."""
+def readout_html(s: Snapshot, gamma: float, frames: int, click_ms: float | None,
+                 puncture_stops: bool | None = None) -> str:
+    """The readout panel: state, RCM error large and coloured against its limit, servo, NCC, puncture
+    (``puncture_stops`` False: the network only advises, said beside its probability)."""
     r = s.record or {}
     rcm = r.get("rcm_error_um")
     colour = "#888" if rcm is None else "#2ecc71" if rcm < 0.75 * RCM_LIMIT_UM else \
@@ -502,7 +504,8 @@ def readout_html(s: Snapshot, gamma: float, frames: int, click_ms: float | None)
         ("Tip confidence", _fmt(r.get("tip_confidence"), ".2f")),
         ("NCC score", _fmt(r.get("ncc_score"), ".3f")),
         ("NCC drop / gamma", "-" if drop is None else f"{drop:.3f} / {gamma:.3f}"),
-        ("Puncture prob.", _fmt(r.get("puncture_probability"), ".2f")),
+        ("Puncture prob." + (" (advisory)" if puncture_stops is False else ""),
+         _fmt(r.get("puncture_probability"), ".2f")),
         ("Broyden updates", f"{r.get('broyden_updates', 0)} (last change {_fmt(s.jacobian_change, '.1%')})"),
         ("Elapsed", _fmt(s.elapsed_s, ".1f", " s")),
         ("Sim time", f"{s.sim_t:.1f} s at {s.rtf:.2f}x real time"),

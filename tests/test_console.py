@@ -181,3 +181,17 @@ def test_unlit_glb_marks_every_material_unlit_and_stays_loadable():
     assert doc["materials"] and all("KHR_materials_unlit" in m["extensions"] for m in doc["materials"])
     back = trimesh.load(io.BytesIO(glb), file_type="glb", force="mesh")
     assert np.allclose(back.extents, (1, 2, 3))
+
+
+def test_the_readout_says_when_the_puncture_network_only_advises():
+    from app.controller import Snapshot
+    from app.server import readout_html
+    from rvc.procedure.navigation import Phase
+
+    s = Snapshot(seq=0, image=None, record={"puncture_probability": 0.8}, phase=Phase.INSERT, message="",
+                 goal_px=None, rcm_m=None, tool_axis=np.zeros(3), plan_p=None, q=np.zeros(5), needle=np.zeros((2, 3)),
+                 trail=np.zeros((0, 3)), sim_t=1.0, elapsed_s=1.0, rtf=1.0, rcm_max_um=None, jacobian_change=None,
+                 truth_phase="tenting")
+    advising = readout_html(s, 0.09, 0, None, puncture_stops=False)
+    assert "Puncture prob. (advisory)" in advising and "0.80" in advising
+    assert "(advisory)" not in readout_html(s, 0.09, 0, None, puncture_stops=True)
