@@ -500,6 +500,8 @@ def _trials(args) -> int:
           f"duration MPC s {fmt(s['duration_mpc_s'])} (paper mean 35); contact overshoot um "
           f"{fmt(s['contact_overshoot_um'])} (paper 39 / 82); puncture Dz um {fmt(s['puncture_overshoot_dz_um'])} "
           f"(paper 11 / 26); {s['realtime_factor']:.2f}x real time; written to {args.out}")
+    for cause, n in s["failures"].items():
+        print(f"  {n:3d}  {cause}")
     return 0
 
 

@@ -25,13 +25,31 @@ def test_bad_campaign_arguments_are_refused_before_anything_runs(argv, message, 
 def test_summary_has_the_design_keys_and_counts_from_truth():
     trial = dict(success=True, double_puncture=False, outcome="hold", damage=[], xy_error_um=5.0, rcm_error_max_um=2.0,
                  duration_s=20.0, mpc=True, contact_overshoot_um=30.0, contact_delay_s=0.1, contact_detected_early=False,
-                 puncture_overshoot_um=[1.0, 2.0, -8.0], sim_s=25.0)
-    failed = dict(trial, success=False, outcome="aborted", xy_error_um=None, puncture_overshoot_um=None, mpc=False)
+                 puncture_overshoot_um=[1.0, 2.0, -8.0], sim_s=25.0, message="holding for injection", in_lumen=True)
+    failed = dict(trial, success=False, outcome="aborted", xy_error_um=None, puncture_overshoot_um=None, mpc=False,
+                  message="needle tip lost for more than 0.5 s", in_lumen=False)
     s = summarize([trial, failed], wall_s=10.0)
     assert DESIGN_KEYS <= set(s)
     assert s["n_trials"] == 2 and s["n_success"] == 1 and s["aborted"] == 1
     assert s["puncture_overshoot_dz_um"]["max"] == 8.0 and s["xy_error_um"]["n"] == 1
     assert s["realtime_factor"] == pytest.approx(5.0)
+    assert s["failures"] == {"aborted: needle tip lost for more than 0.5 s": 1}
+
+
+def test_failures_are_counted_by_cause_from_the_truth():
+    from rvc.trials.campaign import failure_cause
+
+    ok = dict(success=True, outcome="hold", message="holding for injection", in_lumen=True, double_puncture=False,
+              damage=[], events=[[7.8, "puncture", "puncture (tip vanished into the vein)"], [7.9, "hold", ""]])
+    outside = dict(ok, success=False, in_lumen=False)
+    assert failure_cause(ok) is None
+    assert failure_cause(outside) == "hold outside the lumen (puncture cue: tip vanished into the vein)"
+    assert failure_cause(dict(outside, in_lumen=True, double_puncture=True)) == "hold in the lumen (double puncture)"
+    assert failure_cause(dict(outside, in_lumen=True)) == "hold in the lumen, placement over 30 um"
+    cap = dict(outside, outcome="aborted", message="insertion cap of 100 um reached", damage=["cut into an artery"])
+    assert failure_cause(cap) == "aborted: insertion cap of 100 um reached (cut into an artery)"
+    assert failure_cause(dict(cap, double_puncture=True)) == \
+        "aborted: insertion cap of 100 um reached (double puncture)"
 
 
 def test_compare_refuses_a_folder_that_is_no_campaign(tmp_path, capsys):

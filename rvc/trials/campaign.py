@@ -15,6 +15,7 @@ import dataclasses
 import functools
 import json
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Callable
 
@@ -319,8 +320,24 @@ def _stats(values) -> dict | None:
     return None if not v else {"mean": float(np.mean(v)), "median": float(np.median(v)), "max": float(np.max(v)), "n": len(v)}
 
 
+def failure_cause(trial: dict) -> str | None:
+    """Why a trial did not succeed, from the simulator's truth and the stop's own message (None: it
+    succeeded): a hold outside the lumen names the cue that stopped the insertion."""
+    if trial["success"]:
+        return None
+    dp = " (double puncture)" if trial["double_puncture"] else ""
+    if trial["outcome"] != "hold":
+        damage = "" if dp or not trial.get("damage") else f" ({'; '.join(trial['damage'])})"
+        return f"{trial['outcome']}: {trial['message']}{dp}{damage}"
+    if not trial["in_lumen"]:
+        cue = next((m for _, e, m in trial.get("events", ()) if e == "puncture"), "")
+        cue = cue.removeprefix("puncture (").removesuffix(")")
+        return "hold outside the lumen" + (f" (puncture cue: {cue})" if cue else "") + dp
+    return "hold in the lumen" + (dp or ", placement over 30 um")
+
+
 def summarize(trials: list[dict], wall_s: float) -> dict:
-    """The DESIGN.md ``summary.json`` keys (um, s), all from ground truth."""
+    """The DESIGN.md ``summary.json`` keys (um, s), all from ground truth, and the failures by cause."""
     dz = [None if t["puncture_overshoot_um"] is None else abs(t["puncture_overshoot_um"][2]) for t in trials]
     mpc = [t for t in trials if t["mpc"]]
     no_mpc = [t for t in trials if not t["mpc"]]
@@ -340,6 +357,7 @@ def summarize(trials: list[dict], wall_s: float) -> dict:
         "contact_delay_s": _stats(t.get("contact_delay_s") for t in trials),
         "contact_detected_early": sum(t.get("contact_detected_early", False) for t in trials),
         "puncture_overshoot_dz_um": _stats(dz),
+        "failures": dict(Counter(c for c in map(failure_cause, trials) if c is not None).most_common()),
         "mode": trials[0].get("mode", "autonomous") if trials else "autonomous",
         "realtime_factor": sim_s / wall_s if wall_s > 0 else None,
         "wall_s": wall_s,

@@ -145,6 +145,9 @@ def write_report(folder: Path) -> Path:
     for label, key in ROWS:
         lines.append(f"| {label} | {fmt_stats(summary.get(key))} | {PAPER.get(key, '-')} |")
     lines.append(f"| success | {summary['n_success']} / {summary['n_trials']} | {PAPER['success']} |")
+    if summary.get("failures"):
+        lines += ["", "## Failures by cause", "", "| trials | cause |", "| --- | --- |"]
+        lines += [f"| {n} | {cause} |" for cause, n in summary["failures"].items()]
     lines += ["", "## Trials", "", "| trial | eye | MPC | outcome | xy um | RCM max um | duration s | message |",
               "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for t in trials:
