@@ -12,12 +12,14 @@ take immutable :class:`Snapshot` objects.
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from abc import ABC, abstractmethod
 from collections import deque
 from concurrent.futures import Future
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -25,6 +27,7 @@ import numpy as np
 from rvc.config import Scenario
 from rvc.procedure.loop import ProcedureLoop
 from rvc.procedure.navigation import Phase, ProcedureParams
+from rvc.procedure.recording import ProcedureRecorder, new_recording_folder
 from rvc.sim.world import SimWorld
 from rvc.trials.campaign import real_detectors
 
@@ -34,6 +37,8 @@ CALL_TIMEOUT_S = 5.0
 TRAIL_LEN = 3000
 RTF_WINDOW_S = 2.0
 PROCEDURE = (Phase.ALIGN, Phase.LOWER, Phase.CONTACT, Phase.INSERT, Phase.PUNCTURE, Phase.HOLD, Phase.RETRACT)
+STOPPED = (Phase.ABORTED, Phase.ESTOPPED)
+RECORD_AFTER_STOP_S = 5.0  # a stopped procedure's recording goes on this long, then ends (the stop stays)
 
 
 @dataclass(frozen=True)
@@ -60,6 +65,7 @@ class Snapshot:
     truth_phase: str
     events: tuple = field(default_factory=tuple)  # (t, event, message), all so far
     error: str | None = None
+    recording: str | None = None  # the folder the current (or last) procedure is recorded in, and its state
 
 
 class SnapshotThread(ABC):
@@ -102,9 +108,12 @@ class SnapshotThread(ABC):
 
 
 class Controller(SnapshotThread):
-    """The simulated bench and the procedure loop in one thread, driven by the wall clock."""
+    """The simulated bench and the procedure loop in one thread, driven by the wall clock.
+    ``record_dir``: every procedure from Start is recorded in a new folder there
+    (:mod:`rvc.procedure.recording`) until it is back in idle, or ``RECORD_AFTER_STOP_S`` after a stop."""
 
-    def __init__(self, scenario: Scenario, detectors: Callable = real_detectors, params: ProcedureParams | None = None):
+    def __init__(self, scenario: Scenario, detectors: Callable = real_detectors, params: ProcedureParams | None = None,
+                 record_dir: Path | None = None):
         self.world = SimWorld(scenario)
         tip, contact, puncture = detectors(self.world)
         self.loop = ProcedureLoop(self.world.robot, self.world.camera, tip, contact, puncture, params,
@@ -117,6 +126,11 @@ class Controller(SnapshotThread):
         self._last_updates = 0
         self._J_change: float | None = None
         self._error: str | None = None
+        self.record_dir = None if record_dir is None else Path(record_dir)
+        self._recorder: ProcedureRecorder | None = None
+        self._recorded_events = 0  # loop events already written to the recording
+        self._recording: str | None = None  # shown in the UI
+        self._stopped_t: float | None = None
         self.gamma = getattr(contact, "gamma", self.loop.params.gamma)  # the NCC card's threshold, if it has one
         self.puncture_stops = puncture.stops_insertion  # False: the puncture network only advises
         self.min_tip_confidence = self.loop.params.min_tip_confidence
@@ -125,9 +139,10 @@ class Controller(SnapshotThread):
 
     # ----------------------------------------------------------- thread API
     def close(self) -> None:
-        """Stop the robot and the thread."""
+        """Stop the robot and the thread; end the recording."""
         self.loop.estop()
         super().close()
+        self._end_recording("the console was closed")
 
     def call(self, fn: Callable[[ProcedureLoop], object]):
         """Run ``fn(loop)`` in the controller thread between ticks; its result or its exception."""
@@ -193,6 +208,8 @@ class Controller(SnapshotThread):
             self.loop.estop()
             self._error = f"{type(e).__name__}: {e}"
             record = None
+        if self.record_dir is not None:
+            self._record(record)
         if record is not None:
             self._publish(record)
         elif len(self.loop.events) != len(self._snapshot.events) and self._snapshot.record is not None:
@@ -222,6 +239,55 @@ class Controller(SnapshotThread):
         self._last_J, self._last_updates = J, record["broyden_updates"]
         self._set_snapshot(self._make_snapshot(record))
 
+    def _record(self, record: dict | None) -> None:
+        """Write to the procedure's recording: a new one at Start, each fresh frame (``record``), the
+        loop's events as they happen (a stop between frames too); ended back in idle or
+        ``RECORD_AFTER_STOP_S`` after a stop.  A disk error ends the recording, never the procedure."""
+        st, lp = self.loop.state, self.loop
+        try:
+            if record is not None and st.event == "start":
+                self._end_recording("a new procedure was started")
+                sc = self.world.scenario
+                folder = new_recording_folder(self.record_dir, f"seed{sc.seed}")
+                self._recorder = ProcedureRecorder(folder, {"scenario": dataclasses.asdict(sc), "seed": sc.seed,
+                                                            "goal_px": list(st.goal_px), "rcm_m": st.rcm_m.tolist()})
+                self._recorded_events = next(i for i in range(len(lp.events) - 1, -1, -1) if lp.events[i][1] == "start")
+                self._stopped_t = None
+                self._recording = str(folder)
+            rec = self._recorder
+            if rec is None:
+                return
+            if record is not None:
+                rec.frame(record, lp.last_frame.image, self.world.truth().as_json())
+            for t, e, m in lp.events[self._recorded_events:]:
+                rec.event(t, e, m)
+            self._recorded_events = len(lp.events)
+            now = self.world.clock.now()
+            if st.phase in STOPPED and self._stopped_t is None:
+                self._stopped_t = now
+            if st.phase in (Phase.IDLE, Phase.READY):
+                self._end_recording(st.message)
+            elif self._stopped_t is not None and now - self._stopped_t >= RECORD_AFTER_STOP_S:
+                self._end_recording(st.message)
+        except OSError as e:
+            self._recorder = None
+            self._recording = f"recording failed: {e}"
+
+    def _recording_status(self) -> str | None:
+        if self._recording is None:
+            return None
+        if self._recording.startswith("recording failed"):
+            return self._recording
+        return f"{self._recording} ({'recording' if self._recorder else 'ended'})"
+
+    def _end_recording(self, why: str) -> None:
+        rec, self._recorder = self._recorder, None
+        if rec is not None:
+            try:
+                rec.close(self.loop.state.phase.value, why)
+            except OSError as e:
+                self._recording = f"recording failed: {e}"
+
     def _make_snapshot(self, record: dict | None) -> Snapshot:
         w, lp, st = self.world, self.loop, self.loop.state
         frame = w.camera.grab()
@@ -249,6 +315,7 @@ class Controller(SnapshotThread):
             truth_phase=w.truth().phase,
             events=tuple(lp.events),
             error=self._error,
+            recording=self._recording_status(),
         )
 
 

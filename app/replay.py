@@ -1,9 +1,9 @@
-"""Replay of a recorded trial in the console (issue 6, part 5): ``rvc console --replay
-D/recordings/trial_NN.json``.
+"""Replay of a recording in the console (issue 6, part 5; issue 7, part 6): ``rvc console
+--replay D``, D a procedure recorded by the console (:mod:`rvc.procedure.recording`, also
+one cut short by a crash) or a campaign's ``D/recordings/trial_NN.json``.
 
 :class:`ReplayController` stands in for the live :class:`~app.controller.Controller`:
-it plays the trial's video (``trial_NN.mp4`` beside the telemetry, when there is one)
-at the camera rate with the recorded telemetry (tip, goal, phase, NCC, puncture
+it plays the recording's video (when there is one) at the camera rate with the recorded telemetry (tip, goal, phase, NCC, puncture
 probability, RCM error, joints) and the ground truth, in a loop, and shows the eye the
 trial was run on in the 3D view.  Nothing can be controlled: every operator action is
 refused with a message, and nothing moves.
@@ -11,16 +11,15 @@ refused with a message, and nothing moves.
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from app.controller import PROCEDURE, Snapshot, SnapshotThread
 from rvc.config import Scenario
 from rvc.procedure.navigation import Phase, ProcedureParams, rcm_from_tip
+from rvc.procedure.recording import RecordingError, open_recording
 from rvc.sim.world import SimWorld
 
 FRAME_S = 1 / 30
@@ -28,42 +27,16 @@ PROCEDURE_NAMES = {p.value for p in PROCEDURE}
 PAUSE_S = 2.0  # on the last frame before the replay starts again
 
 
-class ReplayError(ValueError):
-    pass
-
-
-def load_recording(path: Path) -> tuple[dict, dict]:
-    """The recording (telemetry, truth) and its trial line from the campaign's ``trials.jsonl``."""
-    path = Path(path)
-    if not path.is_file():
-        raise ReplayError(f"{path}: no such recording (expected D/recordings/trial_NN.json from rvc trials)")
-    try:
-        rec = json.loads(path.read_text())
-        rows = rec["telemetry"]
-        trial_no = rec["trial"]
-    except (ValueError, KeyError, TypeError) as e:
-        raise ReplayError(f"{path}: not a trial recording ({type(e).__name__}: {e})") from None
-    if not rows:
-        raise ReplayError(f"{path}: the recording has no frames")
-    if "q" not in rows[0]:
-        raise ReplayError(f"{path}: not an autonomous trial (operator-model recordings have no robot telemetry)")
-    trials = path.parent.parent / "trials.jsonl"
-    trial = next((t for t in (json.loads(x) for x in trials.read_text().splitlines() if x.strip())
-                  if t.get("trial") == trial_no), None) if trials.is_file() else None
-    if trial is None:
-        raise ReplayError(f"{trials}: no line for trial {trial_no} (the campaign folder is incomplete)")
-    return rec, trial
-
-
 class ReplayController(SnapshotThread):
     """Plays a recording as the console's snapshots (same reader API as the live controller)."""
 
     def __init__(self, scenario: Scenario, recording: Path):
-        self.recording, self.trial = load_recording(recording)
-        self.world = SimWorld(scenario.with_seed(int(self.trial["eye_seed"])))
-        self.rows = self.recording["telemetry"]
-        self.truth = self.recording.get("truth") or []
-        self.frames = self._read_video(Path(recording).with_suffix(".mp4"))
+        rec = open_recording(recording)
+        self.label = rec.meta.get("label") or f"the procedure of {rec.meta.get('started', '?')}"
+        if not rec.rows:
+            raise RecordingError(f"{recording}: the recording has no frames")
+        self.world = SimWorld(scenario.with_seed(int(rec.meta.get("seed", scenario.seed))))
+        self.rows, self.truth, self.frames = rec.rows, rec.truth, rec.frames
         self.min_tip_confidence = ProcedureParams().min_tip_confidence
         self.gamma = ProcedureParams().gamma
         self.puncture_stops = None  # not recorded
@@ -78,19 +51,6 @@ class ReplayController(SnapshotThread):
         self._events_until = np.cumsum([bool(r.get("event")) for r in self.rows])
         self._started = next((r["t"] for r in self.rows if r.get("event") == "start"), None)
         self._init_thread("rvc-replay", self._make(0))
-
-    @staticmethod
-    def _read_video(path: Path) -> list[np.ndarray]:
-        if not path.is_file():
-            return []
-        cap, out = cv2.VideoCapture(str(path)), []
-        while True:
-            ok, f = cap.read()
-            if not ok:
-                break
-            out.append(cv2.cvtColor(f, cv2.COLOR_BGR2RGB))
-        cap.release()
-        return out
 
     def _rcm_point(self) -> np.ndarray | None:
         """The RCM point as the loop set it at Start: 2 cm up the tool axis from the tip."""
@@ -109,7 +69,7 @@ class ReplayController(SnapshotThread):
         self._seq += 1
         return Snapshot(
             seq=self._seq, image=self.frames[i] if i < len(self.frames) else None, record=r, phase=Phase(r["phase"]),
-            message=f"replay of trial {self.trial['trial'] + 1}: {r['message']}", goal_px=tuple(r["goal_px"]) if r.get("goal_px") else None,
+            message=f"replay of {self.label}: {r['message']}", goal_px=tuple(r["goal_px"]) if r.get("goal_px") else None,
             rcm_m=self._rcm, tool_axis=pose.rotation[:, 2].copy(), plan_p=None, q=q, needle=pts,
             trail=self._trail[: self._trail_until[i]], sim_t=r["t"],
             elapsed_s=None if self._started is None else r["t"] - self._started, rtf=1.0,
@@ -128,7 +88,7 @@ class ReplayController(SnapshotThread):
 
     # ------------------------------------------- operator actions: none in a replay
     def _refuse(self, *_args) -> None:
-        raise ValueError("this is a replay of a recorded trial: nothing can be controlled")
+        raise ValueError("this is a replay of a recording: nothing can be controlled")
 
     set_goal = set_rcm = _refuse
 

@@ -10,6 +10,7 @@ disconnecting stops an active procedure (the robot holds) with a message.
 from __future__ import annotations
 
 import errno
+import html
 import io
 import ipaddress
 import secrets
@@ -511,6 +512,7 @@ def readout_html(s: Snapshot, gamma: float, frames: int, click_ms: float | None,
         ("Sim time", f"{s.sim_t:.1f} s at {s.rtf:.2f}x real time"),
         ("Feed frames", str(frames)),
         ("Last goal click", _fmt(click_ms, ".0f", " ms on the server")),
+        ("Recording", f"<span id='rvc-recording'>{html.escape(s.recording or '-')}</span>"),
     ]
     table = "".join(f"<tr><td style='opacity:.7;padding-right:8px'>{k}</td><td>{v}</td></tr>" for k, v in rows)
     return (f"<div style='font-family:sans-serif;font-size:13px'>"
@@ -522,9 +524,9 @@ def readout_html(s: Snapshot, gamma: float, frames: int, click_ms: float | None,
 
 def serve(scenario, host: str = "127.0.0.1", port: int = 8080, allow_remote: bool = False,
           passcode: str | None = None, detectors=real_detectors, feed_fps: float = 30.0,
-          replay: Path | None = None) -> Console:
+          replay: Path | None = None, record_dir: Path | None = None) -> Console:
     """Check the host policy and the port, start the controller (or the replay of a recorded
-    trial) and the console, print the URL."""
+    trial) and the console, print the URL.  ``record_dir``: where each procedure is recorded."""
     if passcode is not None and not passcode.strip():
         raise ConsoleError("--passcode must not be empty")
     if not 1.0 <= feed_fps <= 120.0:
@@ -538,7 +540,7 @@ def serve(scenario, host: str = "127.0.0.1", port: int = 8080, allow_remote: boo
 
         controller = ReplayController(scenario, replay)
     else:
-        controller = Controller(scenario, detectors)
+        controller = Controller(scenario, detectors, record_dir=record_dir)
     controller.start()
     try:
         console = Console(controller, host, port, passcode, feed_fps)
@@ -546,6 +548,8 @@ def serve(scenario, host: str = "127.0.0.1", port: int = 8080, allow_remote: boo
         controller.close()
         raise
     print(f"RVC console: {console.url}", flush=True)
+    if record_dir is not None and replay is None:
+        print(f"each procedure is recorded under {Path(record_dir).resolve()}", flush=True)
     if console.passcode:
         print(f"operator passcode: {console.passcode}", flush=True)
     return console

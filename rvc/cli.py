@@ -534,6 +534,21 @@ def _faults(args) -> int:
     return 0 if s["unsafe_total"] == 0 else 1
 
 
+def _replay(args) -> int:
+    from rvc.procedure.recording import describe, open_recording
+
+    path = Path(args.recording)
+    if path.is_dir() and not (path / "meta.json").exists():  # a folder of recordings: each of them
+        found = sorted(p for p in path.iterdir() if (p / "meta.json").is_file())
+        if not found:
+            raise ValueError(f"{path}: neither a recording nor a folder of recordings (no meta.json in it or below)")
+        for folder in found:
+            print(describe(open_recording(folder, images=False)), flush=True)
+        return 0
+    print(describe(open_recording(path, images=False)))
+    return 0
+
+
 def _console(args) -> int:
     from functools import partial
 
@@ -542,7 +557,8 @@ def _console(args) -> int:
 
     console = serve(load_scenario(args.scenario), args.host, args.port, args.allow_remote, args.passcode,
                     detectors=partial(real_detectors, int8=args.int8), feed_fps=args.feed_fps,
-                    replay=Path(args.replay) if args.replay else None)
+                    replay=Path(args.replay) if args.replay else None,
+                    record_dir=None if args.record_dir == "" else Path(args.record_dir))
     try:
         while True:
             time.sleep(1.0)
@@ -686,9 +702,16 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--int8", action="store_true", help="the tip network quantised to int8 (faster; models/tip_net.md)")
     o.add_argument("--feed-fps", type=float, default=30.0, help="most feed frames per second pushed to browsers "
                                                                "(lower it for slow browsers, e.g. software WebGL)")
-    o.add_argument("--replay", default=None, help="replay a recorded trial (D/recordings/trial_NN.json from rvc trials; "
-                                                  "its video, telemetry and eye) instead of running the simulator")
+    o.add_argument("--replay", default=None, help="replay a recording (a folder the console recorded, or "
+                   "D/recordings/trial_NN.json from rvc trials: its video, telemetry and eye) instead of the simulator")
+    o.add_argument("--record-dir", default="recordings", help="each procedure's video, telemetry and events are "
+                   "written here as they happen, a folder per procedure (default ./recordings; '' records nothing)")
     o.set_defaults(func=_console)
+
+    y = sub.add_parser("replay", help="print what happened in a recorded procedure (a console recording, also one "
+                                      "cut short by a crash, or D/recordings/trial_NN.json)")
+    y.add_argument("recording", help="a recording folder, a folder of them, or a campaign trial_NN.json")
+    y.set_defaults(func=_replay)
 
     b = sub.add_parser("bench", help="time the hot paths")
     b.add_argument("--scenario", default=None)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ import pytest
 from app.controller import Controller
 from rvc.config import load_scenario
 from rvc.procedure.navigation import Phase
+from rvc.procedure.recording import read_recording
 from rvc.sim.oracles import OracleContactDetector, OraclePunctureDetector, OracleTipDetector
 from rvc.trials.campaign import simulated_click
 
@@ -28,8 +30,8 @@ def wait_for(ctrl: Controller, cond, timeout_s: float, what: str):
 
 
 @pytest.mark.slow
-def test_controller_three_clicks_estop_and_reset():
-    ctrl = Controller(load_scenario(None), detectors=oracles)
+def test_controller_three_clicks_estop_and_reset(tmp_path):
+    ctrl = Controller(load_scenario(None), detectors=oracles, record_dir=tmp_path)
     ctrl.start()
     try:
         s = wait_for(ctrl, lambda s: s.record is not None and s.seq > 3, 60, "frames")
@@ -68,6 +70,12 @@ def test_controller_three_clicks_estop_and_reset():
         ctrl.request("reset")
         s = wait_for(ctrl, lambda s: s.phase is Phase.IDLE, 10, "the reset")
         assert s.goal_px is None and s.error is None
+        # the procedure was recorded from Start to the reset, E-stop and all (issue 5 part 8)
+        assert s.recording is not None and s.recording.endswith("(ended)")
+        rec = read_recording(Path(s.recording.rsplit(" (", 1)[0]))
+        assert rec.end is not None and [e[1] for e in rec.events][:1] == ["start"] and "estop" in [e[1] for e in rec.events]
+        assert len(rec.rows) == len(rec.frames) == len(rec.truth) > 3 and rec.meta["seed"] == ctrl.world.scenario.seed
+        assert rec.rows[0]["phase"] == "align" and rec.rows[-1]["phase"] == "idle"
     finally:
         ctrl.close()
     with pytest.raises(RuntimeError, match="not running"):

@@ -7,7 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
-from app.replay import ReplayController, ReplayError
+from app.replay import ReplayController
+from rvc.procedure.recording import RecordingError as ReplayError
 from rvc.config import load_scenario
 from rvc.robot.kinematics import SherKinematics
 

@@ -66,11 +66,11 @@ def _detectors():
 
 
 @pytest.fixture
-def console():
+def console(tmp_path):
     from app.server import serve
     from rvc.config import load_scenario
 
-    c = serve(load_scenario(None), port=_free_port(), detectors=_detectors())
+    c = serve(load_scenario(None), port=_free_port(), detectors=_detectors(), record_dir=tmp_path / "recordings")
     yield c
     c.close()
 
@@ -195,6 +195,13 @@ def test_three_clicks_to_hold_in_chromium(console, browser):
     assert ctrl.world.truth().phase == "lumen"
     assert float(rcm_readout) < RCM_LIMIT_UM
     assert snap.rcm_max_um < RCM_LIMIT_UM
+    # the page names the folder the procedure is being recorded in; it holds the feed up to the hold
+    from rvc.procedure.recording import read_recording
+
+    shown = _text(page, "#rvc-recording")
+    assert shown.endswith("(recording)"), shown
+    rec = read_recording(shown.rsplit(" (", 1)[0])
+    assert "hold" in [e[1] for e in rec.events] and len(rec.frames) == len(rec.rows) > 30
 
 
 def test_one_operator_controls_and_leaving_stops_safely(console, browser):
