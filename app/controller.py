@@ -38,6 +38,10 @@ TRAIL_LEN = 3000
 RTF_WINDOW_S = 2.0
 PROCEDURE = (Phase.ALIGN, Phase.LOWER, Phase.CONTACT, Phase.INSERT, Phase.PUNCTURE, Phase.HOLD, Phase.RETRACT)
 STOPPED = (Phase.ABORTED, Phase.ESTOPPED)
+# manual jog (test mode): direction -> (unit step, in the needle's frame); X/Y/Z in the robot frame
+JOG_DIRECTIONS = {"X-": ((-1, 0, 0), False), "X+": ((1, 0, 0), False), "Y-": ((0, -1, 0), False),
+                  "Y+": ((0, 1, 0), False), "Up": ((0, 0, 1), False), "Down": ((0, 0, -1), False),
+                  "Needle in": ((0, 0, 1), True), "Needle out": ((0, 0, -1), True)}
 RECORD_AFTER_STOP_S = 5.0  # a stopped procedure's recording goes on this long, then ends (the stop stays)
 
 
@@ -66,6 +70,7 @@ class Snapshot:
     events: tuple = field(default_factory=tuple)  # (t, event, message), all so far
     error: str | None = None
     recording: str | None = None  # the folder the current (or last) procedure is recorded in, and its state
+    eye: str = ""  # which simulated eye: scenario and seed
 
 
 class SnapshotThread(ABC):
@@ -114,10 +119,9 @@ class Controller(SnapshotThread):
 
     def __init__(self, scenario: Scenario, detectors: Callable = real_detectors, params: ProcedureParams | None = None,
                  record_dir: Path | None = None):
-        self.world = SimWorld(scenario)
-        tip, contact, puncture = detectors(self.world)
-        self.loop = ProcedureLoop(self.world.robot, self.world.camera, tip, contact, puncture, params,
-                                  kin=self.world.kin)
+        self._detectors, self._params = detectors, params
+        self.world, self.loop = self._bench(scenario)
+        self.eye_label = f"seed {scenario.seed}"
         self._calls: deque[tuple[Callable, Future]] = deque()
         self._trail: deque = deque(maxlen=TRAIL_LEN)
         self._rtf_hist: deque = deque()
@@ -131,11 +135,17 @@ class Controller(SnapshotThread):
         self._recorded_events = 0  # loop events already written to the recording
         self._recording: str | None = None  # shown in the UI
         self._stopped_t: float | None = None
-        self.gamma = getattr(contact, "gamma", self.loop.params.gamma)  # the NCC card's threshold, if it has one
-        self.puncture_stops = puncture.stops_insertion  # False: the puncture network only advises
+        lp = self.loop  # the NCC card's threshold, if it has one; False: the puncture network only advises
+        self.gamma = getattr(lp.contact_detector, "gamma", lp.params.gamma)
+        self.puncture_stops = lp.puncture_detector.stops_insertion
         self.min_tip_confidence = self.loop.params.min_tip_confidence
         self._seq = 0
         self._init_thread("rvc-controller", self._make_snapshot(None))
+
+    def _bench(self, scenario: Scenario) -> tuple[SimWorld, ProcedureLoop]:
+        world = SimWorld(scenario)
+        tip, contact, puncture = self._detectors(world)
+        return world, ProcedureLoop(world.robot, world.camera, tip, contact, puncture, self._params, kin=world.kin)
 
     # ----------------------------------------------------------- thread API
     def close(self) -> None:
@@ -171,6 +181,39 @@ class Controller(SnapshotThread):
     def estop(self) -> None:
         """Stops the robot at once, from the caller's thread (the loop's E-stop is thread-safe)."""
         self.loop.request("estop")
+
+    # Test mode (issue 5 part 7): another eye, and manual jogs.
+    def new_eye(self, scenario: Scenario, label: str | None = None) -> None:
+        """A fresh simulated eye (``scenario``: a new seed, or another shipped scenario) in place of
+        this one, only outside a procedure with the robot at rest.  It is built in the caller's thread
+        (loading the networks takes a while) and swapped in between ticks; the robot starts at its
+        home pose over the new eye and the goal and RCM point are to be set again."""
+        world, loop = self._bench(scenario)
+
+        def swap(lp: ProcedureLoop) -> None:
+            if lp.state.phase not in (Phase.IDLE, Phase.READY, *STOPPED) or lp.plan is not None:
+                raise ValueError(f"a new eye only outside a procedure, with the robot at rest (now {lp.state.phase.value})")
+            self._end_recording("the eye was changed")
+            self.world, self.loop = world, loop
+            self.eye_label = label or f"seed {scenario.seed}"
+            self._trail.clear()
+            self._rtf_hist.clear()
+            self._rcm_max = self._last_J = self._J_change = self._error = None
+            self._last_updates = 0
+
+        self.call(swap)
+
+    def jog(self, direction: str, step_m: float, gain: float) -> None:
+        """One manual jog step of the tip, ``step_m`` toward ``direction`` (:data:`JOG_DIRECTIONS`) at
+        ``gain`` of the loop's top jog speed (the paper's pedal gain), pivoting about the RCM point."""
+        from rvc.procedure.loop import JOG_SPEED_MAX_M_S
+
+        if direction not in JOG_DIRECTIONS:
+            raise ValueError(f"unknown jog direction {direction!r}; expected one of {', '.join(JOG_DIRECTIONS)}")
+        if not (np.isfinite(gain) and 0 < gain <= 1):
+            raise ValueError(f"jog gain must be in (0, 1], got {gain!r}")
+        unit, tool = JOG_DIRECTIONS[direction]
+        self.call(lambda lp: lp.jog(step_m * np.asarray(unit, float), gain * JOG_SPEED_MAX_M_S, tool_frame=tool))
 
     # --------------------------------------------------------------- loop
     def _run(self) -> None:
@@ -316,6 +359,7 @@ class Controller(SnapshotThread):
             events=tuple(lp.events),
             error=self._error,
             recording=self._recording_status(),
+            eye=self.eye_label,
         )
 
 

@@ -90,7 +90,7 @@ class ReplayController(SnapshotThread):
     def _refuse(self, *_args) -> None:
         raise ValueError("this is a replay of a recording: nothing can be controlled")
 
-    set_goal = set_rcm = _refuse
+    set_goal = set_rcm = new_eye = jog = _refuse
 
     def request(self, name: str) -> None:
         """Stop requests (a controlling tab closing) are fine: nothing moves; the rest are refused."""

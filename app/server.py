@@ -29,6 +29,7 @@ import viser.transforms as vtf
 from app.controller import Controller, Snapshot
 from app.geometry import MM, ImagePlane, ray_to_pixel, retina_patch_mesh, tilted_rotation, unlit_glb
 from app.overlay import draw_overlay
+from rvc.config import load_scenario, shipped_scenarios
 from rvc.perception.goal_check import goal_warnings
 from rvc.procedure.navigation import ACTIVE, Phase
 from rvc.robot.kinematics import urdf_xml
@@ -117,6 +118,9 @@ class Panel:
     buttons: dict[str, viser.GuiButtonHandle]
     readout: viser.GuiHtmlHandle
     plots: dict[str, viser.GuiUplotHandle]
+    scenario: viser.GuiDropdownHandle | None = None  # test mode: which shipped scenario a new eye is drawn from
+    jog_step: viser.GuiSliderHandle | None = None  # um
+    jog_gain: viser.GuiSliderHandle | None = None
 
 
 class Console:
@@ -245,10 +249,23 @@ class Console:
         gui.add_html(ESTOP_KEY_HTML)
         with gui.add_folder("Plots"):
             plots = {key: self._add_plot(gui, key) for key in PLOTS}
+        with gui.add_folder("Test mode (simulated SHER)", expand_by_default=False):
+            scenario = gui.add_dropdown("Scenario", shipped_scenarios(), initial_value="default",
+                                        hint="shipped scenarios (rvc/scenarios); a new eye is drawn from it")
+            new_eye = gui.add_button("New eye", hint="a fresh simulated eye (new seed), outside a procedure")
+            gui.add_markdown("**Manual jog** (robot-assisted, outside a procedure): each press moves the tip one "
+                             "step, pivoting about the RCM point.")
+            jog_step = gui.add_slider("Jog step (um)", 10, 500, 10, 100)
+            jog_gain = gui.add_slider("Jog gain", 0.1, 1.0, 0.05, 0.5, hint="pedal gain: of 0.5 mm/s")
+            jog_xy = gui.add_button_group("Jog", ["X-", "X+", "Y-", "Y+"])
+            jog_z = gui.add_button_group("Jog Z", ["Up", "Down", "Needle in", "Needle out"])
         with gui.add_folder("View", expand_by_default=False):
             for name in ("Both", "Feed", "3D"):
                 gui.add_button(name).on_click(lambda e, n=name: self._set_view(e.client, n))
-        panel = Panel(client, role, passcode, take, buttons, readout, plots)
+        panel = Panel(client, role, passcode, take, buttons, readout, plots, scenario, jog_step, jog_gain)
+        new_eye.on_click(lambda e: self._new_eye(e.client))
+        for group in (jog_xy, jog_z):
+            group.on_click(lambda e: self._jog(e.client, e.target.value))
         take.on_click(lambda e: self._take_control(e.client))
         actions = {"set_rcm": self._set_rcm, "start": lambda c: self._request(c, "start"),
                    "stop": lambda c: self._request(c, "stop", needs_control=False), "estop": self._estop,
@@ -361,6 +378,30 @@ class Console:
         if (not needs_control or self._has_control(client)) and self._run(
                 client, f"{name.capitalize()} refused", lambda: self.controller.request(name)):
             self._refresh_all()
+
+    def _new_eye(self, client) -> None:
+        """Test mode: a fresh eye (random seed) of the shipped scenario picked in this browser."""
+        with self._lock:
+            panel = self._panels.get(client.client_id)
+        if panel is None or not self._has_control(client):
+            return
+        name = panel.scenario.value
+        if name not in shipped_scenarios():  # only the listed names, never a path from the browser
+            client.add_notification("New eye refused", f"unknown scenario {name!r}", color="red", auto_close_seconds=6.0)
+            return
+        seed = secrets.randbelow(2**31 - 2) + 1
+        if self._run(client, "New eye refused",
+                     lambda: self.controller.new_eye(load_scenario(name).with_seed(seed), f"{name}, seed {seed}")):
+            self._add_eye(self.controller.world)
+            self._notify_all("New eye", f"Scenario {name}, seed {seed}: set the goal and the RCM point.", "blue")
+            self._refresh_all()
+
+    def _jog(self, client, direction: str) -> None:
+        with self._lock:
+            panel = self._panels.get(client.client_id)
+        if panel is not None and self._has_control(client):
+            self._run(client, "Jog refused", lambda: self.controller.jog(direction, panel.jog_step.value * 1e-6,
+                                                                         panel.jog_gain.value))
 
     def _estop(self, client) -> None:
         self.controller.estop()
@@ -498,6 +539,7 @@ def readout_html(s: Snapshot, gamma: float, frames: int, click_ms: float | None,
     drop = r.get("ncc_drop")
     rows = [
         ("State", f"<b id='rvc-state'>{s.phase.value}</b>"),
+        ("Eye", html.escape(s.eye) or "-"),
         ("Message", s.error or s.message or "-"),
         ("Goal", "<span id='rvc-goal'>" + ("-" if s.goal_px is None else
                                           f"({s.goal_px[0]:.1f}, {s.goal_px[1]:.1f}) px") + "</span>"),

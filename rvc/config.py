@@ -193,15 +193,22 @@ def scenario_from_dict(data: dict) -> Scenario:
     return _build(Scenario, data, "")
 
 
+def shipped_scenarios() -> list[str]:
+    """Names of the scenarios shipped in ``rvc/scenarios`` (``default`` first)."""
+    names = sorted(f.name[:-5] for f in resources.files("rvc.scenarios").iterdir() if f.name.endswith(".toml"))
+    return sorted(names, key=lambda n: n != "default")
+
+
 def load_scenario(path: str | Path | None = None) -> Scenario:
-    """Load and validate a scenario TOML file; ``None`` loads the shipped default."""
-    if path is None:
-        text = resources.files("rvc.scenarios").joinpath("default.toml").read_text()
-        name = "default.toml"
+    """Load and validate a scenario TOML file; ``None`` loads the shipped default, and the name of a
+    shipped scenario (``shipped_scenarios()``, no such file here) loads that one."""
+    if path is None or (not Path(path).exists() and str(path) in shipped_scenarios()):
+        name = f"{path or 'default'}.toml"
+        text = resources.files("rvc.scenarios").joinpath(name).read_text()
     else:
         p = Path(path)
         if not p.is_file():
-            raise ScenarioError(f"scenario file not found: {p}")
+            raise ScenarioError(f"scenario file not found: {p} (shipped scenarios: {', '.join(shipped_scenarios())})")
         if p.stat().st_size > 1_000_000:
             raise ScenarioError(f"scenario file too large (over 1 MB): {p}")
         try:

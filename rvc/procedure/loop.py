@@ -47,6 +47,8 @@ MIN_RETINA_INLIERS = 12  # feature matches agreeing with the retina's motion bel
 # the whole image moving this far at the tip from one frame to the next is the microscope (bumped, zoomed), not
 # the eye: breathing moves it by 0.6 px a frame at most (60 um at 0.25 Hz, 175 px/mm)
 CAMERA_JUMP_PX = 4.0
+JOG_MAX_M = 1e-3  # one manual jog step at most
+JOG_SPEED_MAX_M_S = 0.5e-3  # the alignment's speed
 
 
 class ProcedureLoop:
@@ -120,6 +122,35 @@ class ProcedureLoop:
             self.estop()
         with self._lock:
             self._requests.append(name)
+
+    def jog(self, delta_m, speed_m_s: float, tool_frame: bool = False) -> None:
+        """Manual robot-assisted motion (issue 5 part 7: the operator drives the SHER, as with the
+        paper's pedal): the tip moves by ``delta_m`` (m; robot frame, or with ``tool_frame`` the
+        needle's, z along the needle) at ``speed_m_s``, the tool
+        pivoting about the RCM point (the one set, or the default ``rcm_distance_m`` up the axis),
+        planned by the RCM optimiser and tracked through the safety monitor like any move.  Only
+        outside a procedure and not E-stopped; Stop or E-stop ends it, and a new jog replaces it."""
+        d = np.asarray(delta_m, dtype=float)
+        if d.shape != (3,) or not np.all(np.isfinite(d)) or not 0 < np.linalg.norm(d) <= JOG_MAX_M:
+            raise ValueError(f"a jog is 3 finite coordinates of at most {JOG_MAX_M * 1e3:.1f} mm, got {delta_m!r}")
+        if not (np.isfinite(speed_m_s) and 0 < speed_m_s <= JOG_SPEED_MAX_M_S):
+            raise ValueError(f"jog speed must be in (0, {JOG_SPEED_MAX_M_S * 1e3:.1f}] mm/s, got {speed_m_s!r} m/s")
+        with self._lock:
+            st = self.state
+            if self._estopped or st.phase not in (nav.Phase.IDLE, nav.Phase.READY):
+                raise ValueError(f"jogging is only possible outside a procedure (now {st.phase.value}"
+                                 f"{', E-stopped: reset first' if self._estopped else ''})")
+            js = self._history[-1]
+            pose = self.kin.tip_pose(js.q)
+            rcm = st.rcm_m if st.rcm_m is not None else nav.rcm_from_tip(pose.translation, pose.rotation[:, 2],
+                                                                          self.params)
+            waypoint = pose.translation + (pose.rotation @ d if tool_frame else d)
+            plan = self.optimizer.solve(pose.translation, pose.rotation, self.kin.body_jacobian(js.q) @ self._qd_sent,
+                                        waypoint, rcm_goal_rotation(self.kin, js.q, waypoint, rcm), rcm,
+                                        max(float(np.linalg.norm(d)) / speed_m_s, MIN_MOVE_S))
+            if not plan.success:
+                raise RuntimeError(f"the jog could not be planned about the RCM point ({plan.status}): nothing moved")
+            self.plan, self.plan_started = plan, js.t
 
     def estop(self) -> None:
         """Zero commanded velocity at once and latch until a reset."""
@@ -244,6 +275,9 @@ class ProcedureLoop:
             request = self._requests.popleft() if self._requests else None
             if request == "reset":
                 self._estopped = False
+            if self.state.phase in (nav.Phase.IDLE, nav.Phase.READY) and self.plan is not None and (
+                    request == "stop" or self._motion_done()):  # a jog stopped by the operator, or done
+                self._stop_motion()
             try:
                 return self._process(frame, js, request)
             except Exception as e:  # noqa: BLE001 - any failure in a cycle ends in a safe, explained stop

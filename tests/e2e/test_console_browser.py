@@ -302,3 +302,24 @@ def test_escape_and_space_are_keyboard_estops(console, browser):
         assert s.message == "E-stop" and not np.any(robot.last_sent), key
         page.get_by_role("button", name="Reset").click()
         _wait_state(ctrl, lambda s: s.phase is Phase.IDLE, 30)
+
+
+def test_test_mode_new_eye_and_a_manual_jog_in_chromium(console, browser):
+    """Issue 5 part 7: in the Test mode folder, a new eye of a picked shipped scenario replaces the
+    simulated one (the readout names it), and a jog button moves the tip one step up."""
+    ctrl = console.controller
+    page, _ = _open(browser, console)
+    page.get_by_text("Test mode (simulated SHER)").click()
+    seed0 = ctrl.world.scenario.seed
+    page.get_by_role("button", name="New eye").dispatch_event("click")
+    _wait(page, lambda: ctrl.world.scenario.seed != seed0, 60, "the new eye")
+    _wait(page, lambda: "default, seed" in page.locator("body").inner_text(), 30, "the eye readout")
+    z0 = ctrl.world.kin.tip_pose(ctrl.world.robot.q_true).translation[2]
+    page.get_by_role("button", name="Up", exact=True).dispatch_event("click")
+    _wait(page, lambda: ctrl.world.kin.tip_pose(ctrl.world.robot.q_true).translation[2] - z0 > 95e-6, 30,
+          "the jog up (100 um)")
+    page.wait_for_timeout(1500)
+    assert ctrl.world.kin.tip_pose(ctrl.world.robot.q_true).translation[2] - z0 == pytest.approx(100e-6, abs=6e-6)
+    assert ctrl.snapshot().phase.value == "idle" and ctrl.loop.plan is None
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(SHOTS / "4_test_mode.png"), timeout=120_000)
