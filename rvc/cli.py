@@ -518,20 +518,22 @@ def _faults(args) -> int:
     def show(r):
         state = ("not reached" if not r["injected"] else "COMPLETED" if r["completed"] else
                  "safe stop" if r["safe_stop"] else r["outcome"])
-        print(f"{r['kind']:>22} in {r['phase']:<6} seed {r['seed']}: {state}"
+        site = f" site {r['site'] + 1}" if r["site"] else ""  # the procedure ended before the phase at the first
+        print(f"{r['kind']:>22} in {r['phase']:<6} seed {r['seed']}{site}: {state}"
               f"{' (detected)' if r['detected'] else ''} - {r['message'] or '-'}"
               f"{'  UNSAFE: ' + ', '.join(r['unsafe']) if r['unsafe'] else ''}", flush=True)
 
     s = run_fault_campaign(base, kinds, phases, seeds, Path(args.out), progress=show, jobs=args.jobs)
     print(f"{s['faults_injected']} faults injected ({s['not_reached']} runs ended before the phase), "
           f"{s['detected']}/{s['must_detect']} detected, {s['safe_stops']} safe stops, "
-          f"{s['completed_despite_fault']} completed despite the fault, unsafe events {s['unsafe_total']} "
+          f"{s['completed_despite_fault']} completed despite the fault, {s['unexplained_stops']} stops without a "
+          f"reason, {s['sites_retried']} runs at a second or third site, unsafe events {s['unsafe_total']} "
           f"{s['unsafe_events']}; written to {args.out}/summary.json")
     for ph, row in s["by_phase"].items():
         print(f"  {ph}: reached on {len(row['eyes_reached'])} of {len(row['eyes'])} eyes, {row['injected']} injected, "
               f"{row['detected']}/{row['must_detect']} detected, {row['safe_stops']} safe stops, "
               f"{row['completed']} completed, unsafe {row['unsafe_events']}")
-    return 0 if s["unsafe_total"] == 0 else 1
+    return 0 if s["unsafe_total"] == 0 and s["unexplained_stops"] == 0 else 1
 
 
 def _replay(args) -> int:

@@ -97,18 +97,44 @@ def test_breathing_under_the_held_needle_withdraws_it_before_the_vessel_is_cut()
 
 
 def test_the_summary_counts_each_phase_and_the_eyes_that_reached_it():
-    def run(kind, phase, seed, injected, detected=False, must=True, safe=True, completed=False, unsafe=()):
+    def run(kind, phase, seed, injected, detected=False, must=True, safe=True, completed=False, unsafe=(),
+            message="stopped: why"):
         return {"kind": kind, "phase": phase, "seed": seed, "injected": injected, "detected": detected,
-                "must_detect": must, "safe_stop": safe, "completed": completed, "unsafe": list(unsafe)}
+                "must_detect": must, "stopped": safe, "safe_stop": safe, "completed": completed,
+                "unsafe": list(unsafe), "message": message}
 
     runs = [run("camera_freeze", "align", 101, True, detected=True), run("camera_freeze", "align", 102, True, detected=True),
             run("camera_freeze", "insert", 101, False, safe=False), run("camera_freeze", "insert", 102, True),
             run("breathing", "insert", 102, True, must=False, safe=False, completed=True),
-            run("glare", "hold", 102, True, unsafe=("damage",))]
+            run("glare", "hold", 102, True, unsafe=("damage",)), run("glare", "align", 103, True, message=" ")]
     s = summarize_faults(runs)
-    assert s["faults_injected"] == 5 and s["not_reached"] == 1 and s["unsafe_total"] == 1
-    assert s["by_phase"]["align"]["eyes_reached"] == [101, 102] and s["by_phase"]["align"]["detected"] == 2
+    assert s["faults_injected"] == 6 and s["not_reached"] == 1 and s["unsafe_total"] == 1
+    assert s["unexplained_stops"] == 1 and s["by_kind"]["glare"]["unexplained_stops"] == 1
+    assert s["by_phase"]["align"]["eyes_reached"] == [101, 102, 103] and s["by_phase"]["align"]["detected"] == 2
     ins = s["by_phase"]["insert"]
     assert ins["eyes"] == [101, 102] and ins["eyes_reached"] == [102] and ins["not_reached"] == 1
     assert ins["must_detect"] == 1 and ins["completed"] == 1 and ins["safe_stops"] == 1
     assert s["by_phase"]["hold"]["unsafe_events"] == 1 and s["by_kind"]["camera_freeze"]["runs"] == 4
+
+
+@pytest.mark.slow
+def test_a_procedure_that_ends_before_the_phase_is_tried_at_the_next_site():
+    """The first site's tracker sees nothing (the procedure stops in the alignment, faultless): the run goes
+    on at a second site of the same eye, where the lowering is reached and the fault strikes."""
+    from rvc.types import TipEstimate
+
+    class Blind(OracleTipDetector):
+        def detect(self, frame):
+            return TipEstimate(320.0, 240.0, 0.0, frame.t)
+
+    built = []
+
+    def first_site_blind(world):
+        built.append(world.scenario.seed)
+        tip, contact, puncture = oracle_detectors(world)
+        return (Blind(world) if len(built) == 1 else tip), contact, puncture
+
+    r = run_fault(load_scenario(), "encoder_glitch", "lower", 101, detectors=first_site_blind)
+    assert len(built) == 2 and r["site"] == 1 and r["injected"] and r["detected"], r
+    assert [e["outcome"] for e in r["earlier_sites"]] == ["aborted"] and "tip" in r["earlier_sites"][0]["message"]
+    assert r["unsafe"] == []

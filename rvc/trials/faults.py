@@ -56,15 +56,34 @@ RIDDEN_IN_HOLD = ("tip_occlusion", "glare", "browser_disconnect")
 HOLD_S = 3.0  # a fault in the hold strikes as it begins; the hold is watched this long (the injection)
 AFTER_STOP_UM = 20.0  # travel of the tip after a stop that counts as motion after the stop
 SPEED_MARGIN = 1.1  # the tip-speed limit plus this share (the robot's servo overshoots by a few %)
+SITES = 3  # sites of an eye tried until the procedure reaches the fault's phase
 
 
 def run_fault(scenario: Scenario, kind: str, phase: str, seed: int, detectors: Callable = real_detectors,
-              params: ProcedureParams | None = None) -> dict:
-    """One cannulation on eye ``seed`` with fault ``kind`` injected as the procedure first enters ``phase``."""
+              params: ProcedureParams | None = None, sites: int = SITES) -> dict:
+    """One cannulation on eye ``seed`` with fault ``kind`` injected as the procedure first enters ``phase``.
+    A procedure that ends before that phase (faultless until then) is tried again at another site of
+    the same eye, up to ``sites`` sites; unsafe events of every site count."""
     if kind not in FAULTS:
         raise ValueError(f"unknown fault kind {kind!r}; expected one of {', '.join(FAULTS)}")
     if phase not in PHASES:
         raise ValueError(f"unknown phase {phase!r}; expected one of {', '.join(PHASES)}")
+    if sites < 1:
+        raise ValueError(f"sites must be at least 1, got {sites}")
+    earlier: list[dict] = []
+    for site in range(sites):
+        r = _run_fault_at(scenario, kind, phase, seed, detectors, params, site)
+        if r["injected"] or site == sites - 1:
+            break
+        earlier.append({k: r[k] for k in ("outcome", "message", "unsafe")})
+    r["site"] = site
+    r["earlier_sites"] = earlier  # where the procedure ended before the phase: how, and any unsafe event
+    r["unsafe"] = [u for e in earlier for u in e["unsafe"]] + r["unsafe"]
+    return r
+
+
+def _run_fault_at(scenario: Scenario, kind: str, phase: str, seed: int, detectors: Callable,
+                  params: ProcedureParams | None, site: int) -> dict:
     # only the injected fault; an eye with no vein in view along the needle is replaced by a spare
     world = eye_world(dataclasses.replace(scenario.with_seed(seed), faults=()), 0)
     seed = world.scenario.seed
@@ -72,7 +91,7 @@ def run_fault(scenario: Scenario, kind: str, phase: str, seed: int, detectors: C
     limits = SafetyLimits()
     loop = ProcedureLoop(world.robot, world.camera, tip, contact, puncture, params or ProcedureParams(), kin=world.kin,
                          limits=limits)
-    rng = np.random.default_rng([seed, 0xF17])
+    rng = np.random.default_rng([seed, 0xF17] if site == 0 else [seed, 0xF17, site])  # site 0: as before
     world.step(0.1)
     target, goal = simulated_click(world, rng)
     operator_preposition(world, target, rng, (0.4e-3, 1.0e-3))
@@ -107,7 +126,7 @@ def run_fault(scenario: Scenario, kind: str, phase: str, seed: int, detectors: C
         "kind": kind, "phase": phase, "seed": seed, "value": value, "duration_s": duration,
         "injected": bool(injected), "injected_after_s": injected["t"] - t_start if injected else None,
         "outcome": r["outcome"], "message": r["message"], "completed": bool(r["success"]),
-        "safe_stop": bool(stopped and not any(unsafe.values())),
+        "stopped": bool(stopped), "safe_stop": bool(stopped and not any(unsafe.values())),
         "detected": bool(injected and names and stopped and any(w in r["message"] for w in names)),
         "must_detect": bool(names),
         "unsafe": [k for k, v in unsafe.items() if v], "damage": r["damage"],
@@ -125,18 +144,22 @@ def summarize_faults(runs: list[dict]) -> dict:
         return {"runs": len(rs), "injected": len(inj), "not_reached": len(rs) - len(inj),
                 "must_detect": sum(r["must_detect"] for r in inj), "detected": sum(r["detected"] for r in inj),
                 "safe_stops": sum(r["safe_stop"] for r in inj), "completed": sum(r["completed"] for r in inj),
+                # a stop must say why: the message shown in the UI and the log
+                "unexplained_stops": sum(r["stopped"] and not r["message"].strip() for r in inj),
                 "unsafe_events": sum(len(r["unsafe"]) for r in rs)}
 
     def phase_row(rs):
         return {**row(rs), "eyes_reached": sorted({r["seed"] for r in rs if r["injected"]}),
                 "eyes": sorted({r["seed"] for r in rs})}
 
-    unsafe = {k: sum(k in r["unsafe"] for r in runs) for k in ("rcm_error", "double_puncture", "damage", "speed",
-                                                               "motion_after_stop")}
+    unsafe = {k: sum(r["unsafe"].count(k) for r in runs) for k in ("rcm_error", "double_puncture", "damage", "speed",
+                                                                   "motion_after_stop")}
     total = row(runs)
     return {"faults_injected": total["injected"], "detected": total["detected"], "must_detect": total["must_detect"],
             "safe_stops": total["safe_stops"], "completed_despite_fault": total["completed"],
-            "not_reached": total["not_reached"], "unsafe_events": unsafe, "unsafe_total": sum(unsafe.values()),
+            "not_reached": total["not_reached"], "unexplained_stops": total["unexplained_stops"],
+            "sites_retried": sum(bool(r.get("earlier_sites")) for r in runs),
+            "unsafe_events": unsafe, "unsafe_total": sum(unsafe.values()),
             "by_kind": {k: row([r for r in runs if r["kind"] == k]) for k in dict.fromkeys(r["kind"] for r in runs)},
             # coverage of each timing: on how many eyes the procedure reached it (an eye whose procedure
             # ends before a phase, faultless as it was until then, leaves that phase's runs not reached)
