@@ -516,7 +516,7 @@ ESTOP_KEY_HTML = (
 )
 NOTIFY = {"contact": ("Contact", "blue"), "puncture": ("Puncture", "violet"), "hold": ("Hold", "green"),
           "aborted": ("Aborted", "red"), "estop": ("E-STOP", "red"), "retracted": ("Retracted", "gray"),
-          "withdrawn": ("Needle withdrawn", "orange")}
+          "withdrawn": ("Needle withdrawn", "orange"), "retry": ("Insertion retried", "orange")}
 
 
 def _status_line(s: Snapshot) -> str:

@@ -189,6 +189,48 @@ def test_insertion_cap_without_puncture_aborts():
     assert s.phase is Phase.ABORTED and "insertion cap" in s.message and c.motion == "stop"
 
 
+def _inserting_with_a_camera():
+    """An insertion begun at (0, 0, 0.98 mm) with a Jacobian of 136 px/mm (identity axes)."""
+    s, _ = lowering()
+    s = dataclasses.replace(s, servo=dataclasses.replace(s.servo, J=np.eye(2) * 136e3))
+    c0 = np.array([0, 0, 0.98e-3])
+    s, _ = run(s, [obs(0.5, contact=True, xyz=c0), obs(0.7, xyz=c0), obs(0.8, xyz=c0, motion_done=False)])
+    assert s.phase is Phase.INSERT and s.insert_from is not None
+    return s, c0
+
+
+def test_an_insertion_cap_with_the_tip_moving_as_the_robot_moved_it_goes_back_and_lowers_again_once():
+    s, c0 = _inserting_with_a_camera()
+    end = c0 + 95e-6 * AXIS  # the tip went where the robot took it: 95 um * cos 25 deg * 136 px/mm = 11.7 px
+    s, c = nav.step(s, obs(1.5, px=(320.0 + 11.0, 240.0), xyz=end, motion_done=True), P)
+    assert s.phase is Phase.ALIGN and s.event == "retry" and "not on the vein" in s.message and s.retries == 1
+    assert c.motion == "move" and np.allclose(c.waypoint, c0) and s.contact_xyz is None and s.lifting and s.rearm
+    # back at the contact point: re-aligned on settled frames, then lowering with a new NCC template;
+    # the old template's drop is no contact meanwhile
+    s, c = nav.step(s, obs(1.6, xyz=end, motion_done=False, contact=True), P)
+    assert s.phase is Phase.ALIGN and c.motion == "none"
+    s, cmds = run(s, [obs(1.7 + 0.02 * k, xyz=c0, contact=True) for k in range(4)])
+    assert [c.start_contact for c in cmds] == [False, False, True, False]  # aligned on the third settled frame
+    assert s.phase is Phase.CONTACT and not s.rearm  # then the new template's own drop is contact again
+    # the second cap ends it
+    s, _ = run(s, [obs(2.2, xyz=c0 - [0, 0, 40e-6]), obs(2.3, xyz=c0 - [0, 0, 40e-6], motion_done=False)])
+    assert s.phase is Phase.INSERT
+    s, c = nav.step(s, obs(3.5, px=(331.0, 240.0), xyz=c0 - [0, 0, 40e-6] + 95e-6 * AXIS), P)
+    assert s.phase is Phase.ABORTED and "insertion cap" in s.message and c.motion == "stop"
+
+
+def test_an_insertion_cap_with_the_estimate_fallen_back_is_no_retry():
+    s, c0 = _inserting_with_a_camera()
+    s, c = nav.step(s, obs(1.5, px=(314.0, 240.0), xyz=c0 + 95e-6 * AXIS), P)  # behind: perhaps in the vein
+    assert s.phase is Phase.ABORTED and "insertion cap" in s.message
+    none = ProcedureParams(mpc=False, settle_frames=3, insertion_retries=0)
+    s, c0 = _inserting_with_a_camera()
+    s, c = nav.step(s, obs(1.5, px=(331.0, 240.0), xyz=c0 + 95e-6 * AXIS), none)
+    assert s.phase is Phase.ABORTED
+    with pytest.raises(ValueError, match="insertion_retries"):
+        ProcedureParams(insertion_retries=-1)
+
+
 def test_the_tip_vanishing_into_the_vein_stops_the_insertion_saying_so():
     s, _ = lowering()
     s, _ = run(s, [obs(0.5, contact=True), obs(0.7)])

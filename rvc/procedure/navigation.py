@@ -94,6 +94,14 @@ class ProcedureParams:
     # hard cap on insertion past contact: the deepest tenting (60 um of forward cut) along a needle ~30 degrees
     # down is ~70 um; in campaigns the far wall gave 22-60 um past the puncture, 92-156 um past the insertion start
     max_insertion_m: float = 100e-6
+    # at that cap without a puncture, with the tip having moved in the image as the robot moved it (the
+    # needle not held by a vessel wall: the contact was declared above the tissue, or the tip skated off the
+    # vein), back to where contact was seen and lower again, this many times.  At the five insertion caps of
+    # an eight-eye campaign (out/trials_s17_8) the tip's image motion over the insertion was 0.8-1.2 of what
+    # the robot's travel explains through the Broyden Jacobian; every insertion that punctured ended with
+    # the estimate fallen back along the needle (negative)
+    insertion_retries: int = 1
+    free_insertion_ratio: float = 0.5  # that motion over the explained one, along it, at which the tip was free
     # the tip network's peak mass (models/tip_net.md, run 3): frames below 0.3 were off by 5-20 px (median) in a
     # site that never aligned, but at 0.3 most trials that reached the hold at 0.1 stopped on a lost tip; the
     # alignment judges a median of frames, robust to the outliers 0.1 lets through, and gives up after 60 s
@@ -114,7 +122,7 @@ class ProcedureParams:
     rcm_distance_m: float = 0.02  # virtual RCM this far up the tool axis (paper's experiments)
 
     def __post_init__(self):
-        positive = [f.name for f in dataclasses.fields(self) if f.name != "mpc"]
+        positive = [f.name for f in dataclasses.fields(self) if f.name not in ("mpc", "insertion_retries")]
         for name in positive:
             value = getattr(self, name)
             if not np.isfinite(value) or value <= 0:
@@ -127,6 +135,8 @@ class ProcedureParams:
             raise ValueError(f"min_servo_gain must be at most 1, got {self.min_servo_gain!r}")
         if int(self.settle_frames) != self.settle_frames or int(self.n_traj) != self.n_traj:
             raise ValueError("settle_frames and n_traj must be integers")
+        if int(self.insertion_retries) != self.insertion_retries or self.insertion_retries < 0:
+            raise ValueError(f"insertion_retries must be an integer >= 0, got {self.insertion_retries!r}")
 
     @property
     def servo(self) -> ServoParams:
@@ -185,6 +195,9 @@ class NavState:
     servo_gain: float = 1.0  # share of the servo step taken (halved after each overshoot of the goal)
     settled_err: tuple[float, float] | None = None  # goal minus the settled tip pixel before the last step
     probe: tuple = ()  # ((robot x, y), settled tip px) where the Jacobian probe started and after each move
+    insert_from: tuple | None = None  # (tip px, kinematic tip xyz) at the insertion's first confident frame
+    retries: int = 0  # insertions retried after a cap with the tip free
+    rearm: bool = False  # the next lowering takes a new NCC template (after a retry)
     message: str = ""
     event: str | None = None  # what happened on the last step, for logs and notifications
 
@@ -271,7 +284,8 @@ def step(state: NavState, obs: Observation, params: ProcedureParams) -> tuple[Na
         if state.phase is not Phase.READY:
             why = "a procedure is already running" if state.phase in ACTIVE else "set the goal and the RCM point first"
             return dataclasses.replace(state, message=f"start refused: {why}"), Command()
-        state = _enter(state, Phase.ALIGN, obs.t, "start", started_t=obs.t, tip_seen_t=obs.t, message="",
+        state = _enter(state, Phase.ALIGN, obs.t, "start", started_t=obs.t, tip_seen_t=obs.t, message="", retries=0,
+                       rearm=False, insert_from=None,
                        servo=restart_reference(state.servo), recent_px=(), contact_armed=False,
                        drift_z=None, lifting=False)
     if req == "retract":
@@ -320,7 +334,7 @@ def _settled_px(state: NavState, obs: Observation, px: np.ndarray, params: Proce
 def _contact_found(state: NavState, obs: Observation, cue: str) -> tuple[NavState, Command]:
     """Stop where contact was seen, saying which cue saw it."""
     return _enter(state, Phase.CONTACT, obs.t, "contact", contact_xyz=obs.tip_xyz.copy(), waypoint=None,
-                  message=f"contact ({cue})"), Command("stop")
+                  insert_from=None, message=f"contact ({cue})"), Command("stop")
 
 
 def _align(state: NavState, obs: Observation, params: ProcedureParams):
@@ -334,7 +348,7 @@ def _align(state: NavState, obs: Observation, params: ProcedureParams):
         if not obs.motion_done:
             return state, Command()
         state = dataclasses.replace(state, lifting=False, recent_px=())
-    elif state.contact_armed and obs.contact:  # contact while re-aligning during the lowering
+    elif state.contact_armed and obs.contact and not state.rearm:  # contact while re-aligning during the lowering
         return _contact_found(state, obs, "NCC drop")
     px, stop = _servoing_tip(state, obs, params)
     if stop:
@@ -363,10 +377,10 @@ def _align(state: NavState, obs: Observation, params: ProcedureParams):
     if median is None:
         return state, Command()
     if np.linalg.norm(goal - median) <= params.alpha_px:
-        start_contact = not state.contact_armed
+        start_contact = not state.contact_armed or state.rearm
         z0 = state.lower_start_z if state.lower_start_z is not None else float(obs.tip_xyz[2])
         state = _enter(state, Phase.LOWER, obs.t, "aligned" if start_contact else "realigned",
-                       contact_armed=True, lower_start_z=z0, servo=restart_reference(state.servo))
+                       contact_armed=True, lower_start_z=z0, servo=restart_reference(state.servo), rearm=False)
         return _move(state, obs.tip_xyz - np.array([0, 0, params.eta_m]), params.lower_speed_m_s,
                      start_contact=start_contact)
     return _servo_move(_damped(state, goal - median, params), obs, median, params)
@@ -497,12 +511,42 @@ def _insert(state: NavState, obs: Observation, params: ProcedureParams):
             return state, Command()
         return dataclasses.replace(state, waypoint=None, message=f"tip not seen{_under(obs)}: insertion paused"), Command("stop")
     state = dataclasses.replace(state, tip_seen_t=obs.t)
+    if state.insert_from is None:
+        state = dataclasses.replace(state, insert_from=(_tip_px(obs, params), obs.tip_xyz.copy()))
     if state.waypoint is None:  # the tip is back: resume
         return _move(dataclasses.replace(state, message=""), _insertion_end(state, obs, params), params.insert_speed_m_s)
     if obs.motion_done and obs.t - state.phase_t > 0.5:
+        ratio = _free_tip_ratio(state, obs, params)
+        if state.retries < params.insertion_retries and ratio is not None and ratio >= params.free_insertion_ratio:
+            return _retry(state, obs, params, ratio)
         return abort(state, obs.t, f"insertion cap of {params.max_insertion_m * 1e6:.0f} um reached "
                                     "without a detected puncture")
     return state, Command()
+
+
+def _free_tip_ratio(state: NavState, obs: Observation, params: ProcedureParams) -> float | None:
+    """How far the tip moved in the image over the insertion, along and over what the robot's travel
+    explains through the Broyden Jacobian (about 1: the tip went where the robot took it, not held by
+    a vessel wall; the puncture leaves the estimate fallen back along the needle); None when the
+    robot's travel explains less than 3 px."""
+    px = _tip_px(obs, params)
+    if state.insert_from is None or px is None:
+        return None
+    px0, xyz0 = state.insert_from
+    explained = state.servo.J @ (obs.tip_xyz[:2] - xyz0[:2])
+    n2 = float(explained @ explained)
+    return None if n2 < 9.0 else float((px - px0) @ explained) / n2
+
+
+def _retry(state: NavState, obs: Observation, params: ProcedureParams, ratio: float):
+    """The insertion cap with the tip free (``_free_tip_ratio``): back along the axis to where contact
+    was seen, re-align, and lower again with a new NCC template, once per ``insertion_retries``."""
+    why = (f"insertion cap without a puncture, the tip moving with the robot ({ratio:.2f} of its travel): "
+           "not on the vein; back to the contact point to lower again")
+    back = state.contact_xyz.copy()
+    state = _enter(state, Phase.ALIGN, obs.t, "retry", message=why, retries=state.retries + 1, contact_xyz=None,
+                   drift_z=None, lifting=True, rearm=True, insert_from=None, servo=restart_reference(state.servo))
+    return _move(state, back, params.retract_speed_m_s)
 
 
 def _puncture(state: NavState, obs: Observation, params: ProcedureParams):

@@ -207,8 +207,12 @@ def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int,
     g = world.truth()
     final_kin = world.tip_pose.translation.copy()
     st = loop.state
-    contact_stop = _stop_time(loop, "contact")
-    insert_kin = next((np.array(r["tip_m"]) for r in loop.records if r["phase"] == "insert"), None)
+    # the last contact and the start of the last insertion (an insertion retried after a cap with the tip free
+    # went back to lower again: the placement and the overshoots are those of the one that ended the trial)
+    contact_stop = next((t for t, e, _ in reversed(loop.events) if e == "contact"), None)
+    starts = [i for i, r in enumerate(loop.records) if r["phase"] == "insert" and (
+        i == 0 or loop.records[i - 1]["phase"] != "insert")]
+    insert_kin = np.array(loop.records[starts[-1]]["tip_m"]) if starts else None
     aim = np.asarray(goal_px) if rec.contact_goal_px is None else rec.contact_goal_px
     xy_um = None if rec.contact_px is None else float(np.linalg.norm(rec.contact_px - aim) / g.px_per_mm * 1e3)
     d_punct = None if rec.puncture_kin is None or st.phase is not Phase.HOLD else (final_kin - rec.puncture_kin) * 1e6
@@ -348,6 +352,9 @@ def summarize(trials: list[dict], wall_s: float) -> dict:
         "double_punctures": sum(t["double_puncture"] for t in trials),
         "aborted": sum(t["outcome"] != "hold" for t in trials),
         "damage": sum(bool(t["damage"]) for t in trials),
+        # insertions that met their cap with the tip free and went back to lower again, and how many of those succeeded
+        "insertion_retries": sum(any(e == "retry" for _, e, _ in t.get("events", ())) for t in trials),
+        "retried_successes": sum(t["success"] and any(e == "retry" for _, e, _ in t.get("events", ())) for t in trials),
         "xy_error_um": _stats(t["xy_error_um"] for t in trials),
         "rcm_error_um": _stats(t["rcm_error_max_um"] for t in trials),
         "duration_s": _stats(t["duration_s"] for t in trials),
