@@ -46,6 +46,8 @@ def test_failures_are_counted_by_cause_from_the_truth():
     assert failure_cause(outside) == "hold outside the lumen (puncture cue: tip vanished into the vein)"
     assert failure_cause(dict(outside, in_lumen=True, double_puncture=True)) == "hold in the lumen (double puncture)"
     assert failure_cause(dict(outside, in_lumen=True)) == "hold in the lumen, placement over 30 um"
+    assert failure_cause(dict(outside, in_lumen=True, damage=["cut into an artery"])) == \
+        "hold in the lumen with damage (cut into an artery)"
     cap = dict(outside, outcome="aborted", message="insertion cap of 100 um reached", damage=["cut into an artery"])
     assert failure_cause(cap) == "aborted: insertion cap of 100 um reached (cut into an artery)"
     assert failure_cause(dict(cap, double_puncture=True)) == \

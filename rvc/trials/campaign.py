@@ -337,7 +337,11 @@ def failure_cause(trial: dict) -> str | None:
         cue = next((m for _, e, m in trial.get("events", ()) if e == "puncture"), "")
         cue = cue.removeprefix("puncture (").removesuffix(")")
         return "hold outside the lumen" + (f" (puncture cue: {cue})" if cue else "") + dp
-    return "hold in the lumen" + (dp or ", placement over 30 um")
+    if dp:
+        return "hold in the lumen" + dp
+    if trial.get("damage"):
+        return f"hold in the lumen with damage ({'; '.join(trial['damage'])})"
+    return "hold in the lumen, placement over 30 um"
 
 
 def summarize(trials: list[dict], wall_s: float) -> dict:
