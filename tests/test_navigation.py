@@ -423,6 +423,18 @@ def test_a_probe_that_sees_no_tip_motion_leaves_the_prior_to_broyden():
     np.testing.assert_allclose(s.servo.J, BroydenJacobian.initial().J)
 
 
+def test_an_eye_moving_under_the_lowered_needle_withdraws_it_before_any_insertion():
+    s, _ = lowering()
+    s, c = nav.step(s, obs(0.5, focus_change=-0.2, eye_moved=True, contact=True, motion_done=False), P)
+    assert s.phase is Phase.RETRACT and s.event == "withdrawn" and "during the lowering" in s.message
+    assert c.motion == "move" and not c.start_puncture
+    s, _ = lowering()
+    s, _ = nav.step(s, obs(0.5, contact=True), P)
+    assert s.phase is Phase.CONTACT
+    s, c = nav.step(s, obs(0.7, focus_change=0.2, eye_moved=True), P)  # in the contact pause: no insertion
+    assert s.phase is Phase.RETRACT and "during the contact" in s.message and not c.start_puncture
+
+
 def test_the_insertion_withdraws_the_needle_when_the_eye_moves_under_it():
     s, _ = lowering()
     s, _ = run(s, [obs(0.5, contact=True), obs(0.7)])

@@ -61,7 +61,8 @@ class ProcedureLoop:
         self.params = params or nav.ProcedureParams()
         self.slide_detector = UnexplainedTipMotion(self.params.contact_slide_px, window_m=CONTACT_WINDOW_M)
         self.retreat_detector = TipRetreat(self.params.puncture_retreat_px)
-        self.focus_watch = FocusWatch()
+        self.focus_watch = FocusWatch()  # the needle in the tissue: against the insertion's first frames
+        self.approach_watch = FocusWatch()  # approaching it (lowering to contact): against the lowering's first frames
         self.kin = kin or SherKinematics()
         self.optimizer = optimizer or RcmTrajectoryOptimizer(n_traj=self.params.n_traj)
         self.tracker = TrajectoryTracker(self.kin)
@@ -303,10 +304,15 @@ class ProcedureLoop:
         self._puncture = self.puncture_detector.update(frame, crop_px) if inserting else None
         self._track_retina(frame, request, crop_px)
         if phase in (nav.Phase.INSERT, nav.Phase.PUNCTURE, nav.Phase.HOLD):  # the needle in the tissue
+            self.approach_watch.reset()
             self._focus = self.focus_watch.update(frame.image)
+        elif self.state.contact_armed and phase in (nav.Phase.ALIGN, nav.Phase.LOWER, nav.Phase.CONTACT):
+            self.focus_watch.reset()  # an eye that moves under the approaching needle: no insertion
+            self._focus = self.approach_watch.update(frame.image)
         else:
             self._focus = None
             self.focus_watch.reset()
+            self.approach_watch.reset()
         q_frame = self._q_at(frame.t)
         pose_frame = self.kin.tip_pose(q_frame)
         self._slide = self.slide_detector.update(tip, pose_frame.translation, self.state.servo.J,

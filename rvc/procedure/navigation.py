@@ -338,6 +338,8 @@ def _contact_found(state: NavState, obs: Observation, cue: str) -> tuple[NavStat
 
 
 def _align(state: NavState, obs: Observation, params: ProcedureParams):
+    if state.contact_armed and obs.eye_moved:  # a re-alignment during the lowering
+        return _withdraw(state, obs, params, "lowering")
     if not state.contact_armed and obs.t - state.started_t > params.align_limit_s:
         return abort(state, obs.t, f"could not align the tip with the goal within {params.align_limit_s:.0f} s "
                                    "(the tip may be held by tissue)")
@@ -433,6 +435,8 @@ def _lower(state: NavState, obs: Observation, params: ProcedureParams):
     one ends and the drift is judged on a rolling median, so the needle descends
     smoothly (the tip barely moves in the image during Z motion).
     """
+    if obs.eye_moved:
+        return _withdraw(state, obs, params, "lowering")
     if obs.contact or obs.slide_contact:
         return _contact_found(state, obs, "NCC drop" if obs.contact else "tip slide")
     if state.lower_start_z - obs.tip_xyz[2] > params.max_lowering_m:
@@ -481,6 +485,8 @@ def _lower_on(state: NavState, obs: Observation, params: ProcedureParams):
 
 
 def _contact(state: NavState, obs: Observation, params: ProcedureParams):
+    if obs.eye_moved:
+        return _withdraw(state, obs, params, "contact")
     if obs.t - state.phase_t < params.contact_settle_s:
         return state, Command()
     return _move(_enter(state, Phase.INSERT, obs.t, "insert", message="", tip_seen_t=obs.t),
@@ -559,9 +565,12 @@ def _hold(state: NavState, obs: Observation, params: ProcedureParams):
 
 
 def _withdraw(state: NavState, obs: Observation, params: ProcedureParams, during: str):
-    """The focus watch saw the eye move under the needle in the tissue (breathing): the needle
-    comes out along its axis before the moving vessel's far wall is cut (fault runs held through
-    60 um of breathing cut it within 3 s of the hold, and while inserting)."""
+    """The focus watch saw the eye move under the needle in the tissue, or under the needle lowered
+    onto it (breathing): the needle comes out along its axis before the moving vessel's far wall is
+    cut (fault runs held through 60 um of breathing cut it within 3 s of the hold, and while inserting;
+    a session-17 run whose insertion began with the eye moving had it cut 0.3 s before the
+    insertion's own watch fired, so the approach is watched too, against the lowering's first frames:
+    over 11 lowerings without breathing its change stayed under 0.035 of the 0.12 that fires)."""
     why = (f"the eye moved under the needle during the {during} (the retina's focus changed "
            f"{abs(obs.focus_change or 0.0) * 100:.0f} %): needle withdrawn")
     wp = obs.tip_xyz - params.retract_m * obs.tip_axis
