@@ -25,7 +25,7 @@ from typing import Callable
 import numpy as np
 
 from rvc.config import Scenario
-from rvc.procedure.loop import ProcedureLoop
+from rvc.procedure.loop import JOG_SPEED_MAX_M_S, ProcedureLoop
 from rvc.procedure.navigation import Phase, ProcedureParams
 from rvc.procedure.recording import ProcedureRecorder, new_recording_folder
 from rvc.sim.world import SimWorld
@@ -133,7 +133,8 @@ class Controller(SnapshotThread):
         self.record_dir = None if record_dir is None else Path(record_dir)
         self._recorder: ProcedureRecorder | None = None
         self._recorded_events = 0  # loop events already written to the recording
-        self._recording: str | None = None  # shown in the UI
+        self._recording: str | None = None  # the current or last recording's folder, shown in the UI
+        self._record_error: str | None = None  # why recording failed (disk full...): shown instead
         self._stopped_t: float | None = None
         lp = self.loop  # the NCC card's threshold, if it has one; False: the puncture network only advises
         self.gamma = getattr(lp.contact_detector, "gamma", lp.params.gamma)
@@ -206,8 +207,6 @@ class Controller(SnapshotThread):
     def jog(self, direction: str, step_m: float, gain: float) -> None:
         """One manual jog step of the tip, ``step_m`` toward ``direction`` (:data:`JOG_DIRECTIONS`) at
         ``gain`` of the loop's top jog speed (the paper's pedal gain), pivoting about the RCM point."""
-        from rvc.procedure.loop import JOG_SPEED_MAX_M_S
-
         if direction not in JOG_DIRECTIONS:
             raise ValueError(f"unknown jog direction {direction!r}; expected one of {', '.join(JOG_DIRECTIONS)}")
         if not (np.isfinite(gain) and 0 < gain <= 1):
@@ -296,7 +295,7 @@ class Controller(SnapshotThread):
                                                             "goal_px": list(st.goal_px), "rcm_m": st.rcm_m.tolist()})
                 self._recorded_events = next(i for i in range(len(lp.events) - 1, -1, -1) if lp.events[i][1] == "start")
                 self._stopped_t = None
-                self._recording = str(folder)
+                self._recording, self._record_error = str(folder), None
             rec = self._recorder
             if rec is None:
                 return
@@ -314,13 +313,11 @@ class Controller(SnapshotThread):
                 self._end_recording(st.message)
         except OSError as e:
             self._recorder = None
-            self._recording = f"recording failed: {e}"
+            self._record_error = f"recording failed: {e}"
 
     def _recording_status(self) -> str | None:
-        if self._recording is None:
-            return None
-        if self._recording.startswith("recording failed"):
-            return self._recording
+        if self._record_error is not None or self._recording is None:
+            return self._record_error
         return f"{self._recording} ({'recording' if self._recorder else 'ended'})"
 
     def _end_recording(self, why: str) -> None:
@@ -329,7 +326,7 @@ class Controller(SnapshotThread):
             try:
                 rec.close(self.loop.state.phase.value, why)
             except OSError as e:
-                self._recording = f"recording failed: {e}"
+                self._record_error = f"recording failed: {e}"
 
     def _make_snapshot(self, record: dict | None) -> Snapshot:
         w, lp, st = self.world, self.loop, self.loop.state
