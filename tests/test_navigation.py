@@ -204,7 +204,9 @@ def test_an_insertion_cap_with_the_tip_moving_as_the_robot_moved_it_goes_back_an
     end = c0 + 95e-6 * AXIS  # the tip went where the robot took it: 95 um * cos 25 deg * 136 px/mm = 11.7 px
     s, c = nav.step(s, obs(1.5, px=(320.0 + 11.0, 240.0), xyz=end, motion_done=True), P)
     assert s.phase is Phase.ALIGN and s.event == "retry" and "not on the vein" in s.message and s.retries == 1
-    assert c.motion == "move" and np.allclose(c.waypoint, c0) and s.contact_xyz is None and s.lifting and s.rearm
+    # back to above the contact point: re-aligning on the tissue drags the tip over it
+    assert c.motion == "move" and np.allclose(c.waypoint, c0 + [0, 0, P.drift_lift_m])
+    assert s.contact_xyz is None and s.lifting and s.rearm
     # back at the contact point: re-aligned on settled frames, then lowering with a new NCC template;
     # the old template's drop is no contact meanwhile
     s, c = nav.step(s, obs(1.6, xyz=end, motion_done=False, contact=True), P)

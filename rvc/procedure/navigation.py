@@ -545,11 +545,15 @@ def _free_tip_ratio(state: NavState, obs: Observation, params: ProcedureParams) 
 
 
 def _retry(state: NavState, obs: Observation, params: ProcedureParams, ratio: float):
-    """The insertion cap with the tip free (``_free_tip_ratio``): back along the axis to where contact
-    was seen, re-align, and lower again with a new NCC template, once per ``insertion_retries``."""
+    """The insertion cap with the tip free (``_free_tip_ratio``): back along the axis to ``drift_lift_m``
+    above where contact was seen, re-align, and lower again with a new NCC template, once per
+    ``insertion_retries``.  Lifted, as before a forward drift's re-alignment: contact is seen with the
+    tip already pressing (tens of um past the first touch), and servoing XY there dragged the tip over
+    the tissue in stick-slip until the re-alignment's limit (two of the four retries of session 17's
+    campaigns, out/trials_s17_8_retry trials 30 and 31)."""
     why = (f"insertion cap without a puncture, the tip moving with the robot ({ratio:.2f} of its travel): "
-           "not on the vein; back to the contact point to lower again")
-    back = state.contact_xyz.copy()
+           "not on the vein; back above the contact point to lower again")
+    back = state.contact_xyz + np.array([0, 0, params.drift_lift_m])
     state = _enter(state, Phase.ALIGN, obs.t, "retry", message=why, retries=state.retries + 1, contact_xyz=None,
                    drift_z=None, lifting=True, rearm=True, insert_from=None, servo=restart_reference(state.servo))
     return _move(state, back, params.retract_speed_m_s)
