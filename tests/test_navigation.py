@@ -207,7 +207,7 @@ def test_an_insertion_cap_with_the_tip_moving_as_the_robot_moved_it_goes_back_an
     # back to above the contact point: re-aligning on the tissue drags the tip over it
     assert c.motion == "move" and np.allclose(c.waypoint, c0 + [0, 0, P.drift_lift_m])
     assert s.contact_xyz is None and s.lifting and s.rearm
-    # back at the contact point: re-aligned on settled frames, then lowering with a new NCC template;
+    # above the contact point: re-aligned on settled frames, then lowering with a new NCC template;
     # the old template's drop is no contact meanwhile
     s, c = nav.step(s, obs(1.6, xyz=end, motion_done=False, contact=True), P)
     assert s.phase is Phase.ALIGN and c.motion == "none"

@@ -156,8 +156,10 @@ class TrialRecorder:
             self.video.release()
 
 
-def _stop_time(loop: ProcedureLoop, name: str) -> float | None:
-    return next((t for t, e, _ in loop.events if e == name), None)
+def _event_time(loop: ProcedureLoop, name: str, last: bool = False) -> float | None:
+    """When the loop's first (``last``: last) event ``name`` happened, or None."""
+    events = reversed(loop.events) if last else loop.events
+    return next((t for t, e, _ in events if e == name), None)
 
 
 def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int,
@@ -209,7 +211,7 @@ def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int,
     st = loop.state
     # the last contact and the start of the last insertion (an insertion retried after a cap with the tip free
     # went back to lower again: the placement and the overshoots are those of the one that ended the trial)
-    contact_stop = next((t for t, e, _ in reversed(loop.events) if e == "contact"), None)
+    contact_stop = _event_time(loop, "contact", last=True)
     starts = [i for i, r in enumerate(loop.records) if r["phase"] == "insert" and (
         i == 0 or loop.records[i - 1]["phase"] != "insert")]
     insert_kin = np.array(loop.records[starts[-1]]["tip_m"]) if starts else None
@@ -225,7 +227,7 @@ def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int,
         "goal_px": [float(goal_px[0]), float(goal_px[1])],
         "xy_error_um": xy_um,
         "rcm_error_max_um": rec.rcm_max * 1e6,
-        "duration_s": (_stop_time(loop, "hold") or world.clock.now()) - t_start,
+        "duration_s": (_event_time(loop, "hold") or world.clock.now()) - t_start,
         "contact_overshoot_um": None if rec.contact_kin is None or insert_kin is None else float(
             np.linalg.norm(insert_kin - rec.contact_kin) * 1e6),
         "contact_delay_s": None if rec.contact_t is None or contact_stop is None else contact_stop - rec.contact_t,
@@ -344,6 +346,10 @@ def failure_cause(trial: dict) -> str | None:
     return "hold in the lumen, placement over 30 um"
 
 
+def _retried(trial: dict) -> bool:
+    return any(e == "retry" for _, e, _ in trial.get("events", ()))
+
+
 def summarize(trials: list[dict], wall_s: float) -> dict:
     """The DESIGN.md ``summary.json`` keys (um, s), all from ground truth, and the failures by cause."""
     dz = [None if t["puncture_overshoot_um"] is None else abs(t["puncture_overshoot_um"][2]) for t in trials]
@@ -357,8 +363,8 @@ def summarize(trials: list[dict], wall_s: float) -> dict:
         "aborted": sum(t["outcome"] != "hold" for t in trials),
         "damage": sum(bool(t["damage"]) for t in trials),
         # insertions that met their cap with the tip free and went back to lower again, and how many of those succeeded
-        "insertion_retries": sum(any(e == "retry" for _, e, _ in t.get("events", ())) for t in trials),
-        "retried_successes": sum(t["success"] and any(e == "retry" for _, e, _ in t.get("events", ())) for t in trials),
+        "insertion_retries": sum(map(_retried, trials)),
+        "retried_successes": sum(t["success"] and _retried(t) for t in trials),
         "xy_error_um": _stats(t["xy_error_um"] for t in trials),
         "rcm_error_um": _stats(t["rcm_error_max_um"] for t in trials),
         "duration_s": _stats(t["duration_s"] for t in trials),
