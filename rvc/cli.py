@@ -13,6 +13,16 @@ import numpy as np
 from rvc.config import ScenarioError, load_scenario
 
 
+def _device(args) -> str:
+    """``--device`` checked before anything runs (an unknown name or a GPU that is not there is an
+    error), as the resolved name the workers and detectors take."""
+    from rvc.perception.device import describe, resolve_device
+
+    device = resolve_device(args.device)
+    print(f"networks on {describe(device)}", flush=True)
+    return str(device)
+
+
 def _render(args) -> int:
     from rvc.sim.scripted import render_sequence
     from rvc.sim.world import SimWorld
@@ -51,7 +61,7 @@ def _bench(args) -> int:
     result = {"render": render}
     print(f"render: median {render['median_ms']:.2f} ms, p95 {render['p95_ms']:.2f} ms per 640x480 frame "
           f"({render['median_ms'] / 10.0:.2f} x the 10 ms target, {render['median_ms'] / 33.3:.2f} x the 33 ms frame)")
-    result["perception"] = _bench_perception(frames, args.threads)
+    result["perception"] = _bench_perception(frames, args.threads, _device(args))
     from rvc.control.bench import bench_optimizer
 
     opt = result["optimizer"] = bench_optimizer()
@@ -72,10 +82,11 @@ def _bench(args) -> int:
     return 0
 
 
-def _bench_perception(frames, threads: int) -> dict:
+def _bench_perception(frames, threads: int, device: str = "cpu") -> dict:
     """Perception per 30 Hz frame on rendered frames of a lowering needle (issue 3, part 6): tip
     tracking, the NCC contact update, the retina's image motion (goal re-registration), and the
-    puncture network's step at its 7 Hz share of the frames."""
+    puncture network's step at its 7 Hz share of the frames; the networks on ``device`` (the int8
+    tip network on the CPU only), OpenCV's parts on the CPU."""
     import torch
 
     from rvc.perception.contact import NccContactDetector
@@ -83,6 +94,7 @@ def _bench_perception(frames, threads: int) -> dict:
     from rvc.perception.puncture_net import NETWORK_HZ, SOURCE_HZ, PunctureNet, crop_around
     from rvc.perception.retina_motion import RetinaMotion
     from rvc.perception.tip_detector import TipDetector
+    from rvc.perception.device import describe
     from rvc.perception.tip_net import bf16_supported, image_tensor
     from rvc.perception.weights import load_weights
     from rvc.types import Frame
@@ -91,12 +103,14 @@ def _bench_perception(frames, threads: int) -> dict:
     from rvc.perception.tip_detector import DEFAULT_WEIGHTS as TIP_WEIGHTS
 
     torch.set_num_threads(threads)
-    tip = TipDetector()
-    tip8 = TipDetector(int8=True) if int8_supported() and ranges_path(TIP_WEIGHTS).is_file() else None
+    tip = TipDetector(device=device)
+    on_cpu = tip.device.type == "cpu"
+    tip8 = TipDetector(int8=True) if on_cpu and int8_supported() and ranges_path(TIP_WEIGHTS).is_file() else None
     card = json.loads(CONTACT_CARD.read_text()) if CONTACT_CARD.is_file() else {}
     ncc = NccContactDetector(card.get("gamma", 0.18), card.get("template_px", 48), card.get("roi_px", 128))
     shipped = PUNCTURE_WEIGHTS.is_file()
-    puncture = (load_weights(PunctureNet(), PUNCTURE_WEIGHTS) if shipped else PunctureNet().eval()).for_inference()
+    puncture = (load_weights(PunctureNet(), PUNCTURE_WEIGHTS) if shipped else PunctureNet().eval()).for_inference(
+        None if on_cpu else False).to(tip.device)
     ms = {"tip": [], "tip_int8": [], "ncc": [], "retina": [], "puncture": []}
     around, hidden = frames[0][1], None
     ncc.start(frames[0][0], around)
@@ -113,7 +127,8 @@ def _bench_perception(frames, threads: int) -> dict:
         t2 = time.perf_counter()
         retina.transform(image)
         t3 = time.perf_counter()
-        _, hidden = puncture.step(image_tensor(crop_around(image, (est.u, est.v))), hidden)
+        p, hidden = puncture.step(image_tensor(crop_around(image, (est.u, est.v)), tip.device), hidden)
+        float(p[0])  # the probability read back, as the detector does (on a GPU: waits for the step)
         t4 = time.perf_counter()
         for name, dt in (("tip", t1 - t0), ("ncc", t2 - t1), ("retina", t3 - t2), ("puncture", t4 - t3)):
             ms[name].append(dt * 1e3)
@@ -123,13 +138,14 @@ def _bench_perception(frames, threads: int) -> dict:
     frame_ms = med["tip_ms"] + med["ncc_ms"] + med["retina_ms"] + share * med["puncture_ms"]
     out = {**med, "puncture_share": share, "frame_ms": frame_ms, "budget_ms": 1e3 / SOURCE_HZ,
            "ratio_to_budget": frame_ms / (1e3 / SOURCE_HZ), "frames": len(frames), "torch_threads": torch.get_num_threads(),
-           "tip_precision": tip.precision, "puncture_bf16": bf16_supported(),
+           "device": describe(tip.device), "tip_precision": tip.precision, "puncture_bf16": on_cpu and bf16_supported(),
            "frame_ms_tip_int8": frame_ms - med["tip_ms"] + med["tip_int8_ms"] if tip8 is not None else None,
            "puncture_weights": str(PUNCTURE_WEIGHTS) if shipped else "random init (no shipped weights: timing only)"}
     print(f"perception: tip {med['tip_ms']:.1f} ms + NCC {med['ncc_ms']:.2f} ms + retina motion {med['retina_ms']:.2f} ms"
           f" + puncture {med['puncture_ms']:.1f} ms "
           f"x 7/30 = {frame_ms:.1f} ms per frame ({out['ratio_to_budget']:.2f} of the 33 ms budget; "
-          f"{len(frames)} frames, {out['torch_threads']} torch threads, tip network {tip.precision}, puncture network "
+          f"{len(frames)} frames, networks on {out['device']}, {out['torch_threads']} torch threads, tip network "
+          f"{tip.precision}, puncture network "
           f"{'bfloat16' if out['puncture_bf16'] else 'float32'}"
           f"{'' if shipped else ', puncture net random init: no ' + str(PUNCTURE_WEIGHTS.name) + ' yet'})")
     if tip8 is not None:
@@ -235,13 +251,13 @@ def _train_puncture(args) -> int:
     if args.stage == "head":
         facts = train_puncture_head(Path(args.data) / "train", Path(args.out), Path(args.encoder_init or "models/tip_net.pt"),
                                     steps=args.steps, n=args.n, batch=args.batch, lr=args.lr, seed=args.seed,
-                                    looks=args.looks, log=lambda m: print(m, flush=True))
+                                    looks=args.looks, log=lambda m: print(m, flush=True), device=args.device)
         print(json.dumps(facts), flush=True)
         return 0
     facts = train_puncture(Path(args.data) / "train", Path(args.out), steps=args.steps, n=args.n, batch=args.batch,
                            lr=args.lr, seed=args.seed, init=Path(args.init) if args.init else None,
                            encoder_init=Path(args.encoder_init) if args.encoder_init else None,
-                           save_every=args.save_every, log=lambda m: print(m, flush=True))
+                           save_every=args.save_every, log=lambda m: print(m, flush=True), device=args.device)
     print(json.dumps(facts), flush=True)
     return 0
 
@@ -256,13 +272,14 @@ def _train(args) -> int:
         if getattr(args, k) is None:
             setattr(args, k, v)
     torch.set_num_threads(args.threads)
+    args.device = _device(args)
     if args.kind == "puncture":
         return _train_puncture(args)
     data = Path(args.data)
     train_dir = _tip_set(data / "train", "train", args.n)
     facts = train_tip(train_dir, Path(args.out), steps=args.steps, batch=args.batch, seed=args.seed, lr=args.lr,
                       init=Path(args.init) if args.init else None, crop=args.crop,
-                      log=lambda m: print(m, flush=True))
+                      log=lambda m: print(m, flush=True), device=args.device)
     print(json.dumps(facts))
     from rvc.perception.int8 import ranges_path
 
@@ -322,7 +339,7 @@ def _eval_contact(args) -> dict:
     seqs = _contact_sequences(load_scenario(args.scenario), args.n, HELDOUT_SEEDS, args.start)
     curves = [drop_curve(s, card["template_px"], card["roi_px"]) for s in seqs]
     ncc = [first_detection(c, card["gamma"]) for c in curves]
-    tip = TipDetector(reacquire_below=0.05)
+    tip = TipDetector(reacquire_below=0.05, device=args.device)
     slide_px = ProcedureParams().contact_slide_px
     slide = [slide_detection(s, tip, slide_px) for s in seqs]
     either = [min((k for k in pair if k is not None), default=None) for pair in zip(ncc, slide)]
@@ -368,7 +385,7 @@ def _eval_puncture(args) -> dict:
     if args.tracker_jitter is not None and not args.set:
         raise ValueError("--tracker-jitter re-centres the crops of a rendered set: give --set D too")
     torch.set_num_threads(args.threads)
-    detector = PunctureDetector(Path(args.weights) if args.weights else None)
+    detector = PunctureDetector(Path(args.weights) if args.weights else None, device=args.device)
     if args.set:
         from rvc.perception.puncture_eval import evaluate_puncture_set
 
@@ -406,6 +423,7 @@ def _eval_puncture(args) -> dict:
 def _eval(args) -> int:
     if args.kind != "puncture" and (args.set or args.tracker_jitter is not None):
         raise ValueError(f"--set and --tracker-jitter score the puncture network, not the {args.kind} detector")
+    args.device = _device(args)
     if args.kind == "puncture":
         result = _eval_puncture(args)
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
@@ -424,7 +442,7 @@ def _eval(args) -> int:
 
     torch.set_num_threads(args.threads)
     scenario = load_scenario(args.scenario)
-    detector = TipDetector(Path(args.weights) if args.weights else None, int8=args.int8)
+    detector = TipDetector(Path(args.weights) if args.weights else None, int8=args.int8, device=args.device)
     shares = _site_shares(args)
     samples = tip_samples(scenario, args.n, HELDOUT_SEEDS, start=args.start, **shares)
     result = {"kind": "tip", "scenario": args.scenario or "default", "heldout_seeds": f"{HELDOUT_SEEDS.start}+{args.start}",
@@ -493,7 +511,7 @@ def _trials(args) -> int:
         raise ValueError("--eyes, --per-eye and --jobs must be at least 1")
     mpc = "none" if args.no_mpc else "all" if args.mpc else "paper"
     s = run_campaign(load_scenario(args.scenario), args.eyes, args.per_eye, mpc, args.jobs, Path(args.out), args.mode,
-                     int8=args.int8, network_stops=args.network_stops)
+                     int8=args.int8, network_stops=args.network_stops, device=_device(args))
     fmt = lambda d: "-" if d is None else f"mean {d['mean']:.1f}, max {d['max']:.1f}"  # noqa: E731
     print(f"{s['n_success']}/{s['n_trials']} success, {s['double_punctures']} double punctures, {s['aborted']} aborted; "
           f"xy error um {fmt(s['xy_error_um'])} (paper 9 / 16); RCM error um {fmt(s['rcm_error_um'])} (paper max 22); "
@@ -523,7 +541,12 @@ def _faults(args) -> int:
               f"{' (detected)' if r['detected'] else ''} - {r['message'] or '-'}"
               f"{'  UNSAFE: ' + ', '.join(r['unsafe']) if r['unsafe'] else ''}", flush=True)
 
-    s = run_fault_campaign(base, kinds, phases, seeds, Path(args.out), progress=show, jobs=args.jobs)
+    from functools import partial
+
+    from rvc.trials.campaign import real_detectors
+
+    s = run_fault_campaign(base, kinds, phases, seeds, Path(args.out), partial(real_detectors, device=_device(args)),
+                           progress=show, jobs=args.jobs)
     print(f"{s['faults_injected']} faults injected ({s['not_reached']} runs ended before the phase), "
           f"{s['detected']}/{s['must_detect']} detected, {s['safe_stops']} safe stops, "
           f"{s['completed_despite_fault']} completed despite the fault, {s['unexplained_stops']} stops without a "
@@ -558,7 +581,7 @@ def _console(args) -> int:
     from rvc.trials.campaign import real_detectors
 
     console = serve(load_scenario(args.scenario), args.host, args.port, args.allow_remote, args.passcode,
-                    detectors=partial(real_detectors, int8=args.int8), feed_fps=args.feed_fps,
+                    detectors=partial(real_detectors, int8=args.int8, device=_device(args)), feed_fps=args.feed_fps,
                     replay=Path(args.replay) if args.replay else None,
                     record_dir=None if args.record_dir == "" else Path(args.record_dir))
     try:
@@ -569,6 +592,11 @@ def _console(args) -> int:
     finally:
         console.close()
     return 0
+
+
+def _add_device(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--device", default="auto", help="where the networks run: auto (a CUDA GPU if PyTorch sees "
+                        "one, else the CPU; the default), cpu, cuda or cuda:N")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -623,6 +651,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--crop", type=int, default=128, help="tip: side of the training crops, px")
     t.add_argument("--save-every", type=int, default=50, help="puncture: checkpoint to --out every this many steps")
     t.add_argument("--out", default=None, help="tip: models/tip_net.pt, puncture: models/puncture_net.pt")
+    _add_device(t)
     t.set_defaults(func=_train)
 
     e = sub.add_parser("eval", help="evaluate a shipped model on freshly rendered held-out data")
@@ -640,6 +669,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--int8", action="store_true", help="tip: the network quantised to int8 (rvc quantize)")
     e.add_argument("--threads", type=int, default=2)
     e.add_argument("--out", required=True, help="metrics JSON")
+    _add_device(e)
     e.set_defaults(func=_eval)
 
     q = sub.add_parser("quantize", help="calibrate the int8 tip network's activation ranges on training frames")
@@ -675,6 +705,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--network-stops", action="store_true",
                    help="the puncture network's fire ends the insertion, as in the paper (default: it advises; the "
                         "tip-retreat cue and the insertion cap end it)")
+    _add_device(c)
     c.add_argument("--out", required=True)
     c.set_defaults(func=_trials)
 
@@ -690,6 +721,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated phases the fault strikes in (default: align,lower,insert,hold)")
     f.add_argument("--seeds", type=int, default=1, help="eyes per kind and phase")
     f.add_argument("--jobs", type=int, default=1, help="runs in parallel processes")
+    _add_device(f)
     f.add_argument("--out", required=True)
     f.set_defaults(func=_faults)
 
@@ -708,6 +740,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "D/recordings/trial_NN.json from rvc trials: its video, telemetry and eye) instead of the simulator")
     o.add_argument("--record-dir", default="recordings", help="each procedure's video, telemetry and events are "
                    "written here as they happen, a folder per procedure (default ./recordings; '' records nothing)")
+    _add_device(o)
     o.set_defaults(func=_console)
 
     y = sub.add_parser("replay", help="print what happened in a recorded procedure (a console recording, also one "
@@ -720,6 +753,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--frames", type=int, default=200)
     b.add_argument("--threads", type=int, default=2, help="torch threads of the perception timing")
     b.add_argument("--out", default=None, help="write the figures as JSON here")
+    _add_device(b)
     b.set_defaults(func=_bench)
     return p
 

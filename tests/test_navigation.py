@@ -412,17 +412,54 @@ def test_with_no_jacobian_learnt_the_first_alignment_probes_x_and_y_then_servos_
     assert float(seen @ want) / (np.linalg.norm(seen) * np.linalg.norm(want)) == pytest.approx(1.0, abs=1e-9)
 
 
-def test_a_probe_that_sees_no_tip_motion_leaves_the_prior_to_broyden():
+def _probe_run(tip_px, n=9):
+    """A first alignment's probe with the tip estimate given by ``tip_px(robot xyz)``."""
     s = nav.set_rcm(nav.set_goal(NavState(), (400.0, 100.0)), [0.0, 0.0, 0.02])
     s, _ = nav.step(s, obs(0.0, request="start"), P)
-    xyz, t = np.array([0.0, 0.0, 1e-3]), 0.0
-    for _ in range(9):  # the tracker is stuck on a decoy: the same pixel after every move
+    xyz, t, cmds = np.array([0.0, 0.0, 1e-3]), 0.0, []
+    for _ in range(n):
+        t += 0.1
+        s, c = nav.step(s, obs(t, px=tip_px(xyz), xyz=tuple(xyz)), P)
+        cmds.append(c)
+        if c.motion == "move":
+            xyz = c.waypoint
+        if s.phase is not Phase.ALIGN or (c.motion == "move" and len(s.probe) == nav.PROBE_POINTS):
+            break  # stopped, or the first servo step after the probe
+    return s, cmds
+
+
+def test_a_probe_whose_tip_does_not_move_stops_saying_the_detector_is_not_on_the_needle():
+    """The tracker stuck on a decoy (the same pixel after every move): servoing on it walked the
+    needle out of view (session 19); the procedure stops instead, and nothing more moves."""
+    s, cmds = _probe_run(lambda xyz: (300.0, 200.0))
+    assert s.phase is Phase.ABORTED and "did not follow the probe moves (0 and 0 px" in s.message
+    assert cmds[-1].motion == "stop" and sum(c.motion == "move" for c in cmds) == 2  # the two probe moves only
+    assert s.servo.updates == 0
+
+
+def test_a_probe_with_small_tip_motion_leaves_the_prior_to_broyden():
+    """7 px per 300 um move: the needle (a low magnification), but too little motion for the
+    finite differences; the alignment goes on from the prior."""
+    s, cmds = _probe_run(lambda xyz: tuple(np.array([300.0, 200.0]) + 7.0 / P.probe_step_m * xyz[:2]))
+    assert s.phase is Phase.ALIGN and s.servo.updates == 0 and len(s.probe) == nav.PROBE_POINTS
+    np.testing.assert_allclose(s.servo.J, BroydenJacobian.initial().J)
+    assert cmds[-1].motion == "move"  # the first servo step
+
+
+def test_a_servo_that_would_walk_the_tip_away_from_where_it_started_stops():
+    """A learnt Jacobian and an estimate that does not follow the tip: each step goes 0.5 mm further;
+    the waypoint beyond max_align_travel_m from Start is refused."""
+    s = started(goal=(400.0, 100.0))
+    xyz, t, moves = np.array([0.0, 0.0, 1e-3]), 0.0, 0
+    for _ in range(200):
         t += 0.1
         s, c = nav.step(s, obs(t, px=(300.0, 200.0), xyz=tuple(xyz)), P)
         if c.motion == "move":
-            xyz = c.waypoint
-    assert len(s.probe) == nav.PROBE_POINTS and s.servo.updates == 0
-    np.testing.assert_allclose(s.servo.J, BroydenJacobian.initial().J)
+            xyz, moves = c.waypoint, moves + 1
+        if s.phase is not Phase.ALIGN:
+            break
+    assert s.phase is Phase.ABORTED and "from where it started (at most 6 mm)" in s.message
+    assert np.linalg.norm(xyz[:2]) <= P.max_align_travel_m and moves == int(P.max_align_travel_m / P.max_align_step_m)
 
 
 def test_an_eye_moving_under_the_lowered_needle_withdraws_it_before_any_insertion():

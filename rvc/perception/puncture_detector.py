@@ -25,7 +25,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from rvc.perception.device import resolve_device
 from rvc.perception.puncture_net import NETWORK_HZ, PunctureNet, crop_around
+from rvc.perception.tip_net import image_tensor
 from rvc.perception.weights import load_weights
 from rvc.types import Frame
 
@@ -53,18 +55,21 @@ class PunctureReading:
 
 class PunctureDetector:
     def __init__(self, weights: Path | None = None, threshold: float = 0.7, consecutive: int = 1,
-                 bf16: bool | None = None, stops_insertion: bool = False):
+                 bf16: bool | None = None, stops_insertion: bool = False, device: str | torch.device | None = None):
         """``stops_insertion``: whether a fire ends the insertion (the paper's system) or only shows and
         logs the probability.  Off by default: the shipped network's probability climbs with the
         insertion's time, and on eight eyes (session 16, `rvc trials --eyes 8 --per-eye 6`) its fire
         came first in 10 insertions, 8 of them in free space after a false contact; advisory, 32 / 48
         against 29 / 48 (its stops outside the lumen became 3 holds in the lumen, caught by the
-        tip-retreat cue, and 6 insertion caps: explained stops instead of holds claiming a puncture)."""
+        tip-retreat cue, and 6 insertion caps: explained stops instead of holds claiming a puncture).
+        ``device``: :func:`rvc.perception.device.resolve_device` (bfloat16 only on a CPU that has it)."""
         if not 0.0 < threshold < 1.0:
             raise ValueError(f"threshold must be in (0, 1), got {threshold!r}")
         if consecutive < 1:
             raise ValueError(f"consecutive must be >= 1, got {consecutive!r}")
-        self.net = load_weights(PunctureNet(), weights or DEFAULT_WEIGHTS).for_inference(bf16)
+        self.device = resolve_device(device)
+        net = load_weights(PunctureNet(), weights or DEFAULT_WEIGHTS)
+        self.net = net.for_inference(bf16 if self.device.type == "cpu" else False).to(self.device)
         self.threshold, self.consecutive, self.stops_insertion = threshold, consecutive, bool(stops_insertion)
         self.reset()
 
@@ -99,8 +104,7 @@ class PunctureDetector:
             return PunctureReading(self._probability, self._punctured, False)
         self._due += self.period_s * (np.floor((frame.t - self._due + 1e-6) / self.period_s) + 1)  # next tick after t
         crop = crop_around(image, (u, v))
-        x = torch.from_numpy(np.ascontiguousarray(crop)).permute(2, 0, 1)[None].float() / 255.0
-        p, self._hidden = self.net.step(x, self._hidden)
+        p, self._hidden = self.net.step(image_tensor(crop, self.device), self._hidden)
         self._probability = float(p[0])
         self._run = self._run + 1 if self._probability >= self.threshold else 0
         self._punctured = self._punctured or self._run >= self.consecutive

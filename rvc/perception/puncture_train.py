@@ -36,6 +36,7 @@ import cv2
 import numpy as np
 import torch
 
+from rvc.perception.device import describe, resolve_device
 from rvc.perception.puncture_detector import step_period_s
 from rvc.perception.puncture_net import CROP, HORIZON, NETWORK_HZ, PunctureNet, puncture_loss, step_bce
 from rvc.perception.tip_net import TipNet
@@ -116,16 +117,19 @@ def encoder_from_tip_net(net: PunctureNet, tip_weights: Path) -> None:
 
 @torch.no_grad()
 def cache_features(net: PunctureNet, events: list[PunctureEvent], looks: int, rng: np.random.Generator,
-                   log=print) -> list[list[np.ndarray]]:
+                   log=print, device: torch.device | None = None) -> list[list[np.ndarray]]:
     """Pooled encoder features (T, FEATURES) of every frame of every event, per look: look 0 as
-    rendered, each further one a random :func:`augment_clip` look of the whole event."""
-    fast = net.for_inference()
+    rendered, each further one a random :func:`augment_clip` look of the whole event; the encoder
+    runs on ``device`` (default the CPU)."""
+    device = device or torch.device("cpu")
+    fast = net.for_inference(None if device.type == "cpu" else False).to(device)
     out, t0 = [], time.time()
     for i, ev in enumerate(events):
         per_look = []
         for look in range(looks):
             crops = ev.crops if look == 0 else augment_clip(ev.crops, rng)
-            per_look.append(np.concatenate([fast.pool(fast._features(clips_tensor(crops[None, k:k + 16])[0])).numpy()
+            per_look.append(np.concatenate([fast.pool(fast._features(clips_tensor(crops[None, k:k + 16])[0].to(device)))
+                                            .float().cpu().numpy()
                                             for k in range(0, len(crops), 16)]))
         out.append(per_look)
         if (i + 1) % 20 == 0 or i + 1 == len(events):
@@ -148,12 +152,15 @@ def _digest(path: Path) -> str:
 
 
 def train_puncture_head(train_dir: Path, out: Path, encoder_init: Path, steps: int, n: int | None = None,
-                        batch: int = 32, lr: float = 3e-3, seed: int = 0, looks: int = 3, log=print) -> dict:
+                        batch: int = 32, lr: float = 3e-3, seed: int = 0, looks: int = 3, log=print,
+                        device: str | torch.device | None = None) -> dict:
     """Stage 1: the encoder from the tip weights ``encoder_init``, frozen; the GRU and head
     trained with the paper's binary cross-entropy on clips of cached features (the
-    reconstruction term only trains the encoder, so it is left to :func:`train_puncture`)."""
+    reconstruction term only trains the encoder, so it is left to :func:`train_puncture`).
+    ``device``: :func:`rvc.perception.device.resolve_device`."""
     if steps < 1 or batch < 1 or looks < 1:
         raise ValueError(f"steps, batch and looks must be >= 1, got {steps}, {batch}, {looks}")
+    device = resolve_device(device)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     events = load_puncture_set(train_dir, n)
@@ -166,8 +173,9 @@ def train_puncture_head(train_dir: Path, out: Path, encoder_init: Path, steps: i
             feats = [[d[f"e{i}_l{k}"] for k in range(looks)] for i in range(len(events))]
         log(f"puncture features: read from {cache}")
     else:
-        feats = cache_features(net, events, looks, np.random.default_rng([seed, 1]), log)  # own stream: the
+        feats = cache_features(net, events, looks, np.random.default_rng([seed, 1]), log, device)  # own stream: the
         np.savez(cache, **{f"e{i}_l{k}": f for i, per in enumerate(feats) for k, f in enumerate(per)})  # same clips either way
+    net.to(device)
     params = list(net.gru.parameters()) + list(net.head.parameters())
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.1)
@@ -180,7 +188,7 @@ def train_puncture_head(train_dir: Path, out: Path, encoder_init: Path, steps: i
             xs.append(feats[e][int(rng.integers(looks))][idx])
             ys.append(y)
             ms.append(m)
-        x, y, m = (torch.from_numpy(np.stack(a)) for a in (xs, ys, ms))
+        x, y, m = (torch.from_numpy(np.stack(a)).to(device) for a in (xs, ys, ms))
         logits = net.sequence_logits(torch.nn.functional.dropout(x, 0.1, training=True))
         loss = step_bce(logits, y, m)
         recent.append(_optimise(opt, sched, loss, logits, y, m))
@@ -190,24 +198,28 @@ def train_puncture_head(train_dir: Path, out: Path, encoder_init: Path, steps: i
             log(f"puncture head step {step}/{steps} loss {mean_loss:.3f} step-accuracy {acc:.3f} ({time.time() - t0:.0f} s)")
     save_weights(net, out)
     return {"stage": "head", "steps": steps, "batch": batch, "lr": lr, "seed": seed, "events": len(events),
-            "looks": looks, "encoder_init": str(encoder_init), "final_loss": round(mean_loss, 4),
+            "looks": looks, "encoder_init": str(encoder_init), "final_loss": round(mean_loss, 4), "device": describe(device),
             "train_seconds": round(time.time() - t0, 1)}
 
 
 def train_puncture(train_dir: Path, out: Path, steps: int, n: int | None = None, batch: int = 2, lr: float = 1e-3,
                    seed: int = 0, init: Path | None = None, encoder_init: Path | None = None,
-                   grad_steps: int | None = GRAD_STEPS, save_every: int = 50, log=print) -> dict:
+                   grad_steps: int | None = GRAD_STEPS, save_every: int = 50, log=print,
+                   device: str | torch.device | None = None) -> dict:
     """Train from scratch (or from ``init``; or with the encoder from the tip weights ``encoder_init``),
     saving to ``out`` every ``save_every`` steps and at the end; return training facts.  Encoder
-    gradients flow through the last ``grad_steps`` steps of each clip (None: all)."""
+    gradients flow through the last ``grad_steps`` steps of each clip (None: all).  ``device``:
+    :func:`rvc.perception.device.resolve_device`."""
     if steps < 1 or batch < 1:
         raise ValueError(f"steps and batch must be >= 1, got steps={steps}, batch={batch}")
+    device = resolve_device(device)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     events = load_puncture_set(train_dir, n)
     net = PunctureNet() if init is None else load_weights(PunctureNet(), init)
     if encoder_init is not None:
         encoder_from_tip_net(net, encoder_init)
+    net.to(device)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps,
                                                 pct_start=min(0.3, max(0.1, 2.0 / steps)))  # >= 2 warm-up steps
@@ -223,7 +235,8 @@ def train_puncture(train_dir: Path, out: Path, steps: int, n: int | None = None,
             clips.append(augment_clip(events[e].crops[idx], rng))
             labels.append(y)
             masks.append(m)
-        x, y, m = clips_tensor(np.stack(clips)), torch.from_numpy(np.stack(labels)), torch.from_numpy(np.stack(masks))
+        x, y, m = (t.to(device) for t in (clips_tensor(np.stack(clips)), torch.from_numpy(np.stack(labels)),
+                                          torch.from_numpy(np.stack(masks))))
         logits, recon = net(x, reconstruct=True, grad_steps=grad_steps)
         loss = puncture_loss(logits, y, recon, x[:, HORIZON - recon.shape[1]:], m)
         recent.append(_optimise(opt, sched, loss, logits, y, m))
@@ -236,4 +249,4 @@ def train_puncture(train_dir: Path, out: Path, steps: int, n: int | None = None,
             save_weights(net, out)
     return {"steps": steps, "batch": batch, "lr": lr, "seed": seed, "events": len(events), "grad_steps": grad_steps,
             "init": None if init is None else str(init), "encoder_init": None if encoder_init is None else str(encoder_init),
-            "final_loss": round(mean_loss, 4), "train_seconds": round(time.time() - t0, 1)}
+            "final_loss": round(mean_loss, 4), "device": describe(device), "train_seconds": round(time.time() - t0, 1)}

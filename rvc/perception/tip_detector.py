@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from rvc.perception.device import resolve_device
 from rvc.perception.int8 import int8_supported, quantized, ranges_path
 from rvc.perception.tip_net import TipNet, bf16_supported, decode, for_inference, image_tensor
 from rvc.perception.weights import load_weights
@@ -25,13 +26,19 @@ class TipDetector:
     2.35 vs 2.27 px, p95 59 vs 66 px on 300 images tracked from guesses up to 40 px off) at 0.7 of
     its cost, which the 33 ms frame budget needs (issue 3, part 6).  ``int8``: run the network
     quantised with the ranges file beside the weights (:mod:`rvc.perception.int8`), about half
-    the time of bfloat16; otherwise the float network (``bf16``: see
-    :func:`~rvc.perception.tip_net.for_inference`)."""
+    the time of bfloat16, on the CPU only; otherwise the float network (``bf16``: see
+    :func:`~rvc.perception.tip_net.for_inference`), in float32 on a GPU.  ``device``: see
+    :func:`rvc.perception.device.resolve_device` (default: a CUDA GPU if there is one)."""
 
     def __init__(self, weights: Path | None = None, roi_px: int = 128, reacquire_below: float = 0.25,
-                 bf16: bool | None = None, int8: bool = False):
+                 bf16: bool | None = None, int8: bool = False, device: str | torch.device | None = None):
         if roi_px % 32:
             raise ValueError(f"roi_px must be a multiple of 32, got {roi_px}")
+        self.device = resolve_device(device)
+        on_cpu = self.device.type == "cpu"
+        if int8 and not on_cpu:
+            raise ValueError(f"the int8 tip network runs on the CPU only, not on {self.device}: drop int8 or use "
+                             "device cpu")
         weights = Path(weights or DEFAULT_WEIGHTS)
         net = load_weights(TipNet(), weights)
         if int8:
@@ -39,8 +46,9 @@ class TipDetector:
                 raise RuntimeError("this PyTorch build has no x86 int8 kernels: run the tip network in float")
             self.net, self.precision = quantized(net, ranges_path(weights)), "int8"
         else:
-            use_bf16 = bf16_supported() if bf16 is None else bf16
-            self.net, self.precision = for_inference(net, use_bf16), "bfloat16" if use_bf16 else "float32"
+            use_bf16 = on_cpu and (bf16_supported() if bf16 is None else bf16)
+            self.net = for_inference(net, use_bf16).to(self.device)
+            self.precision = "bfloat16" if use_bf16 else "float32"
         self.roi_px = roi_px
         self.reacquire_below = reacquire_below
         self.last: TipEstimate | None = None
@@ -50,7 +58,7 @@ class TipDetector:
 
     @torch.inference_mode()
     def _run(self, image: np.ndarray, x0: int, y0: int) -> tuple[float, float, float]:
-        d = decode(self.net(image_tensor(image)))[0]
+        d = decode(self.net(image_tensor(image, self.device)))[0]
         return d.u + x0, d.v + y0, d.confidence
 
     def acquire(self, frame: Frame) -> TipEstimate:

@@ -73,9 +73,13 @@ class TipNet(nn.Module):
         return F.interpolate(y, size=(h, w), mode="bilinear", align_corners=False)[:, 0]
 
 
-def image_tensor(image: np.ndarray) -> torch.Tensor:
-    """H x W x 3 uint8 RGB -> (1, 3, H, W) float in [0, 1], channels_last (the permuted view keeps it)."""
-    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float() / 255.0
+def image_tensor(image: np.ndarray, device: torch.device | None = None) -> torch.Tensor:
+    """H x W x 3 uint8 RGB -> (1, 3, H, W) float in [0, 1], channels_last (the permuted view keeps it),
+    on ``device`` (the uint8 pixels are sent, a quarter of the float bytes)."""
+    pixels = torch.from_numpy(np.ascontiguousarray(image))
+    if device is not None and device.type != "cpu":
+        pixels = pixels.to(device, non_blocking=True)
+    return pixels.permute(2, 0, 1)[None].float() / 255.0
 
 
 def bf16_supported() -> bool:
@@ -134,8 +138,9 @@ class TipDecode:
 
 
 def decode(logits: torch.Tensor, window: int = 3) -> list[TipDecode]:
-    """Tip pixel per image: peak of each marginal refined by a local soft-argmax."""
-    lu, lv = marginal_logits(logits.detach())
+    """Tip pixel per image: peak of each marginal refined by a local soft-argmax (on the CPU: the
+    marginals of a map on a GPU are brought over, H + W values per image)."""
+    lu, lv = (m.cpu() for m in marginal_logits(logits.detach()))
     out = []
     for a, b in zip(F.softmax(lu, 1), F.softmax(lv, 1)):
         (u, cu), (v, cv) = _peak(a, window), _peak(b, window)

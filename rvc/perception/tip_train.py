@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 import torch
 
+from rvc.perception.device import describe, resolve_device
 from rvc.perception.tip_net import TipNet, bf16_supported, tip_loss
 from rvc.perception.weights import load_weights, save_weights
 
@@ -56,16 +57,20 @@ def to_tensor(images: list[np.ndarray]) -> torch.Tensor:
 
 
 def train_tip(train_dir: Path, out: Path, steps: int, batch: int = 16, lr: float = 2e-3, seed: int = 0,
-              log=print, init: Path | None = None, crop: int = CROP, bf16: bool | None = None) -> dict:
+              log=print, init: Path | None = None, crop: int = CROP, bf16: bool | None = None,
+              device: str | torch.device | None = None) -> dict:
     """Train from scratch (or continue from the weights ``init``) on ``crop`` px crops; save to
-    ``out``; return training facts.  ``bf16`` (None: where the CPU has it natively) runs the
+    ``out``; return training facts.  ``bf16`` (None: where the device has it natively) runs the
     forward pass under bfloat16 autocast, about 1.7 x faster per step on AMX; the loss and the
-    weights stay float32."""
-    bf16 = bf16_supported() if bf16 is None else bf16
+    weights stay float32.  ``device``: :func:`rvc.perception.device.resolve_device` (the
+    augmentation stays on the CPU, the network steps on the device)."""
+    device = resolve_device(device)
+    if bf16 is None:
+        bf16 = bf16_supported() if device.type == "cpu" else torch.cuda.is_bf16_supported()
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     images, labels = load_tip_set(train_dir)
-    net = TipNet() if init is None else load_weights(TipNet(), init)
+    net = (TipNet() if init is None else load_weights(TipNet(), init)).to(device)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.1)
     t0 = time.time()
@@ -73,9 +78,9 @@ def train_tip(train_dir: Path, out: Path, steps: int, batch: int = 16, lr: float
     for step in range(1, steps + 1):
         idx = rng.integers(0, len(images), batch)
         pairs = [augment(images[i], labels[i], rng, crop) for i in idx]
-        x = to_tensor([p[0] for p in pairs])
-        uv = torch.from_numpy(np.stack([p[1] for p in pairs]))
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        x = to_tensor([p[0] for p in pairs]).to(device)
+        uv = torch.from_numpy(np.stack([p[1] for p in pairs])).to(device)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
             logits = net(x)
         loss = tip_loss(logits.float(), uv[:, 0], uv[:, 1])
         opt.zero_grad()
@@ -87,7 +92,7 @@ def train_tip(train_dir: Path, out: Path, steps: int, batch: int = 16, lr: float
         if step % 200 == 0 and step < steps:  # a checkpoint, so a stopped run still leaves weights
             save_weights(net, out)
     save_weights(net, out)
-    return {"steps": steps, "batch": batch, "crop": crop, "bf16": bf16, "lr": lr, "seed": seed,
+    return {"steps": steps, "batch": batch, "crop": crop, "bf16": bf16, "device": describe(device), "lr": lr, "seed": seed,
             "init": None if init is None else str(init),
             "train_images": len(images),
             "train_seconds": round(time.time() - t0, 1)}

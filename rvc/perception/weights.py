@@ -24,8 +24,8 @@ def save_tensors(tensors: dict[str, torch.Tensor], path: Path) -> None:
 
 
 def save_weights(net: nn.Module, path: Path) -> None:
-    """State dict in half precision (the card records the format)."""
-    save_tensors({k: (v.half() if v.is_floating_point() else v) for k, v in net.state_dict().items()}, path)
+    """State dict in half precision (the card records the format), on the CPU whatever device trained it."""
+    save_tensors({k: (v.half() if v.is_floating_point() else v).cpu() for k, v in net.state_dict().items()}, path)
 
 
 def load_tensors(path: Path) -> dict[str, torch.Tensor]:

@@ -87,6 +87,14 @@ class ProcedureParams:
     retract_speed_m_s: float = 0.15e-3
     max_align_step_m: float = 0.5e-3  # one servo waypoint at most this far
     probe_step_m: float = 300e-6  # the probe moves along robot X and Y when no Jacobian is learnt yet (~40 px)
+    # ... and each must move the tip seen at least this far in the image (12 px at the lowest magnification a
+    # scenario may set, 40 px/mm); less, and what the detector sees is not the needle: in session 19's console
+    # run with the networks the needle, 0.8 mm above the retina and out of focus, was "seen" on a static retinal
+    # feature, the probe fell back to the prior and the servo took the needle 9 mm sideways out of view
+    probe_min_image_px: float = 5.0
+    # no servo waypoint this far in XY from where the procedure started: a goal in view is never that far (the
+    # paper's view is 4.7 x 3.5 mm); a wrong Jacobian or a false tip would otherwise walk the needle away
+    max_align_travel_m: float = 6e-3
     min_servo_gain: float = 0.25  # overshoots halve the servo step down to this share
     settle_frames: int = 5  # frames whose median tip pixel judges the alignment (robust to outliers)
     contact_settle_s: float = 0.1  # pause between contact and insertion
@@ -197,6 +205,7 @@ class NavState:
     probe: tuple = ()  # ((robot x, y), settled tip px) where the Jacobian probe started and after each move
     insert_from: tuple | None = None  # (tip px, kinematic tip xyz) at the insertion's first confident frame
     retries: int = 0  # insertions retried after a cap with the tip free
+    start_xy: tuple[float, float] | None = None  # kinematic tip XY at Start (the servo's travel is bounded from it)
     rearm: bool = False  # the next lowering takes a new NCC template (after a retry)
     message: str = ""
     event: str | None = None  # what happened on the last step, for logs and notifications
@@ -285,6 +294,7 @@ def step(state: NavState, obs: Observation, params: ProcedureParams) -> tuple[Na
             why = "a procedure is already running" if state.phase in ACTIVE else "set the goal and the RCM point first"
             return dataclasses.replace(state, message=f"start refused: {why}"), Command()
         state = _enter(state, Phase.ALIGN, obs.t, "start", started_t=obs.t, tip_seen_t=obs.t, message="", retries=0,
+                       start_xy=(float(obs.tip_xyz[0]), float(obs.tip_xyz[1])),
                        rearm=False, insert_from=None,
                        servo=restart_reference(state.servo), recent_px=(), contact_armed=False,
                        drift_z=None, lifting=False)
@@ -392,7 +402,8 @@ def _probe(state: NavState, obs: Observation, px: np.ndarray, params: ProcedureP
     """Before the first alignment on a setup with no Jacobian learnt: settle, move ``probe_step_m``
     along robot X, settle, along robot Y, settle, and take the Jacobian from the three settled tip
     pixels (:func:`probe_jacobian`).  Returns the command, or ``None`` once the probe is done and
-    the alignment goes on from here."""
+    the alignment goes on from here; a stop when the tip seen did not move with the probe
+    (``probe_min_image_px``): then it is not the needle, and servoing on it walks the needle away."""
     state, median = _settled_px(state, obs, px, params)
     if median is None:
         return state, Command()
@@ -402,6 +413,12 @@ def _probe(state: NavState, obs: Observation, px: np.ndarray, params: ProcedureP
         step = params.probe_step_m * (np.array([1.0, 0, 0]) if len(probe) == 1 else np.array([0, 1.0, 0]))
         return _move(dataclasses.replace(state, message="probe moves: learning the image Jacobian"),
                      obs.tip_xyz + step, params.align_speed_m_s)
+    moved = np.linalg.norm(np.diff([p[1] for p in probe], axis=0), axis=1)
+    if moved.min() < params.probe_min_image_px:
+        return abort(state, obs.t, f"the tip seen did not follow the probe moves ({moved[0]:.0f} and {moved[1]:.0f} px "
+                                   f"for {params.probe_step_m * 1e6:.0f} um each): the detector is not seeing the "
+                                   "needle (out of focus far above the retina?); bring it down near the retina and "
+                                   "start again")
     return dataclasses.replace(state, message="", servo=probe_jacobian(state.servo, probe, params.servo)), None
 
 
@@ -422,7 +439,13 @@ def _servo_move(state: NavState, obs: Observation, tip_px: np.ndarray, params: P
     """XY waypoint p + [J^-1 (i_goal - i_tt), 0] (paper eq. visual_servoing)."""
     dp = state.servo_gain * servo_step(state.servo, current_goal(state, obs), tip_px, params.servo,
                                        params.max_align_step_m)
-    return _move(state, obs.tip_xyz + np.array([dp[0], dp[1], 0.0]), params.align_speed_m_s)
+    waypoint = obs.tip_xyz + np.array([dp[0], dp[1], 0.0])
+    far = 0.0 if state.start_xy is None else float(np.linalg.norm(waypoint[:2] - state.start_xy))
+    if far > params.max_align_travel_m:
+        return abort(state, obs.t, f"the servo would take the tip {far * 1e3:.1f} mm from where it started (at most "
+                                   f"{params.max_align_travel_m * 1e3:.0f} mm): the tip estimate or the image Jacobian "
+                                   "is wrong")
+    return _move(state, waypoint, params.align_speed_m_s)
 
 
 def _lower(state: NavState, obs: Observation, params: ProcedureParams):

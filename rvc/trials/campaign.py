@@ -39,16 +39,18 @@ CLICK_MIN_COS = (0.7, 0.5)  # a clicked vein runs within 45 degrees of the needl
 NO_MPC_PARAMS = dict(mpc=False, align_speed_m_s=0.25e-3, lower_speed_m_s=0.1e-3)
 
 
-def real_detectors(world: SimWorld, int8: bool = False, network_stops: bool = False):
+def real_detectors(world: SimWorld, int8: bool = False, network_stops: bool = False, device: str | None = None):
     """The shipped perception: tip network (``int8``: quantised, models/tip_net.md), NCC contact detector
-    (tuned card), puncture network (``network_stops``: its fire ends the insertion; otherwise it advises)."""
+    (tuned card), puncture network (``network_stops``: its fire ends the insertion; otherwise it advises);
+    the networks on ``device`` (:func:`rvc.perception.device.resolve_device`: a CUDA GPU if there is one)."""
     from rvc.perception.contact import NccContactDetector
     from rvc.perception.puncture_detector import PunctureDetector
     from rvc.perception.tip_detector import TipDetector
 
     card = json.loads((Path(__file__).resolve().parents[2] / "models" / "contact_ncc.json").read_text())
-    return (TipDetector(reacquire_below=0.05, int8=int8), NccContactDetector(card["gamma"], card["template_px"], card["roi_px"]),
-            PunctureDetector(stops_insertion=network_stops))
+    return (TipDetector(reacquire_below=0.05, int8=int8, device=device),
+            NccContactDetector(card["gamma"], card["template_px"], card["roi_px"]),
+            PunctureDetector(stops_insertion=network_stops, device=device))
 
 
 def simulated_click(world: SimWorld, rng: np.random.Generator,
@@ -394,12 +396,13 @@ def write_campaign(trials: list[dict], summary: dict, out: Path) -> None:
 
 
 def _eye_job(args):
-    scenario, eye, per_eye, mpc_from, threads, mode, video_dir, int8, network_stops = args
+    scenario, eye, per_eye, mpc_from, threads, mode, video_dir, int8, network_stops, device = args
     import torch
 
     torch.set_num_threads(threads)
     return run_eye(scenario, eye, per_eye, mpc_from,
-                   functools.partial(real_detectors, int8=int8, network_stops=network_stops), progress=_print_trial,
+                   functools.partial(real_detectors, int8=int8, network_stops=network_stops, device=device),
+                   progress=_print_trial,
                    mode=mode, video_dir=video_dir)
 
 
@@ -413,16 +416,18 @@ def _print_trial(r: dict) -> None:
 
 
 def run_campaign(scenario: Scenario, eyes: int, per_eye: int, mpc: str, jobs: int, out: Path,
-                 mode: str = "autonomous", int8: bool = False, network_stops: bool = False) -> dict:
+                 mode: str = "autonomous", int8: bool = False, network_stops: bool = False,
+                 device: str | None = None) -> dict:
     """``mpc``: ``paper`` (first half without MPC), ``all`` or ``none``; ``mode``: autonomous, assisted, freehand;
-    ``int8``: the tip network quantised; ``network_stops``: the puncture network's fire ends insertions."""
+    ``int8``: the tip network quantised; ``network_stops``: the puncture network's fire ends insertions;
+    ``device``: where the networks run (:func:`rvc.perception.device.resolve_device`)."""
     n = eyes * per_eye
     mpc_from = {"paper": n // 2, "all": 0, "none": n}[mpc]
     wall0 = time.perf_counter()
     video_dir = Path(out) / "recordings"
     video_dir.mkdir(parents=True, exist_ok=True)
     jobs_args = [(scenario, e, per_eye, mpc_from, max(1, 2 // max(jobs, 1)), mode, video_dir, int8,
-                  network_stops) for e in range(eyes)]
+                  network_stops, device) for e in range(eyes)]
     if jobs > 1:
         import multiprocessing as mp
 
