@@ -344,8 +344,10 @@ class Console:
 
         def set_goal():
             u, v = ray_to_pixel(FEED, np.array(event.ray_origin), np.array(event.ray_direction))
-            image = self.controller.snapshot().image
-            warnings = [] if image is None else goal_warnings(image, (u, v))
+            snap = self.controller.snapshot()
+            rec = snap.record
+            tip = None if rec is None or rec["tip_confidence"] < self.controller.min_tip_confidence else rec["tip_px"]
+            warnings = [] if snap.image is None else goal_warnings(snap.image, (u, v), tip)
             if warnings:  # off a vessel or near the edge: asked, never used on its own
                 self._confirm_goal(client, u, v, warnings)
                 return

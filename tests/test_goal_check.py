@@ -30,3 +30,11 @@ def test_bare_retina_and_the_edge_are_flagged_and_outside_is_refused(world_frame
     assert any("image edge" in w for w in goal_warnings(image, (320, 5)))
     with pytest.raises(ValueError, match="outside the 640x480 image"):
         goal_warnings(image, (700, 20))
+
+
+def test_a_goal_far_from_the_seen_tip_is_flagged(world_frame):
+    world, image = world_frame
+    _, px = simulated_click(world, np.random.default_rng(0))
+    assert goal_warnings(image, px, tip_px=(px[0] - 100, px[1])) == []
+    far = goal_warnings(image, px, tip_px=(px[0] - 300, px[1] - 40))
+    assert len(far) == 1 and "303 px from the needle tip" in far[0]

@@ -1,6 +1,7 @@
 """Checks on a goal click before it is used (issue 7, bad input): a goal too close to the
-image edge, or where no vessel is visible, is not refused but needs the operator's
-confirmation (nothing moves either way: a goal only aims the servo once Start is pressed).
+image edge, where no vessel is visible, or far from the needle tip, is not refused but needs
+the operator's confirmation (nothing moves either way: a goal only aims the servo once Start
+is pressed).
 
 A vessel is a dark line on the retina: the morphological black-top-hat of the green
 channel (vessels absorb green) relative to the local background, taken at its largest
@@ -18,6 +19,10 @@ EDGE_PX = 40  # closer than this to the border, the tip and its tracking crop ma
 VESSEL_CONTRAST = 0.12
 NEAR_PX = 3
 KERNEL_PX = 31  # wider than the widest vein at the highest magnification
+# about 2 mm at the paper's 136 px/mm: the alignment moves the needle at its height, and farther away the
+# tissue may rise above it (on the default eye the cup and its vessels rise up to 250 um within 2 mm of
+# the tip); in session 19's console run a goal 1.8 mm away, the needle 0.2 mm up, dragged the tip over a vein
+FAR_PX = 270
 
 
 def vessel_contrast(image: np.ndarray, px) -> float:
@@ -34,8 +39,9 @@ def vessel_contrast(image: np.ndarray, px) -> float:
     return float(rel[max(cv_ - NEAR_PX, 0):cv_ + NEAR_PX + 1, max(cu - NEAR_PX, 0):cu + NEAR_PX + 1].max())
 
 
-def goal_warnings(image: np.ndarray, px) -> list[str]:
-    """Why the goal pixel ``px`` on ``image`` should be confirmed (empty: nothing to confirm)."""
+def goal_warnings(image: np.ndarray, px, tip_px=None) -> list[str]:
+    """Why the goal pixel ``px`` on ``image`` should be confirmed (empty: nothing to confirm);
+    ``tip_px``: where the tip detector confidently sees the needle tip, if it does."""
     u, v = float(px[0]), float(px[1])
     h, w = image.shape[:2]
     if not (0 <= u < w and 0 <= v < h):
@@ -46,4 +52,7 @@ def goal_warnings(image: np.ndarray, px) -> list[str]:
         out.append(f"the goal is {edge:.0f} px from the image edge (under {EDGE_PX} px): the needle may leave the view")
     if vessel_contrast(image, (u, v)) < VESSEL_CONTRAST:
         out.append("no vessel is visible at the goal: the click may be off the vein")
+    if tip_px is not None and (far := float(np.hypot(u - tip_px[0], v - tip_px[1]))) > FAR_PX:
+        out.append(f"the goal is {far:.0f} px from the needle tip (over {FAR_PX} px): on the way the tip may touch "
+                   "tissue rising above it; jog the needle nearer first (test mode)")
     return out
