@@ -36,5 +36,5 @@ def test_a_goal_far_from_the_seen_tip_is_flagged(world_frame):
     world, image = world_frame
     _, px = simulated_click(world, np.random.default_rng(0))
     assert goal_warnings(image, px, tip_px=(px[0] - 100, px[1])) == []
-    far = goal_warnings(image, px, tip_px=(px[0] - 300, px[1] - 40))
-    assert len(far) == 1 and "303 px from the needle tip" in far[0]
+    far = goal_warnings(image, px, tip_px=(px[0] - 350, px[1] - 40))
+    assert len(far) == 1 and "352 px from the needle tip" in far[0]

@@ -19,10 +19,12 @@ EDGE_PX = 40  # closer than this to the border, the tip and its tracking crop ma
 VESSEL_CONTRAST = 0.12
 NEAR_PX = 3
 KERNEL_PX = 31  # wider than the widest vein at the highest magnification
-# about 2 mm at the paper's 136 px/mm: the alignment moves the needle at its height, and farther away the
-# tissue may rise above it (on the default eye the cup and its vessels rise up to 250 um within 2 mm of
-# the tip); in session 19's console run a goal 1.8 mm away, the needle 0.2 mm up, dragged the tip over a vein
-FAR_PX = 270
+# about 2.3 mm at the paper's 136 px/mm: the alignment moves the needle at its height (the console hands it
+# over 0.35 mm above the tissue under it), and farther away the tissue may rise above it (on the default eye
+# the cup and its vessels rise up to 250 um within 2 mm of the tip, 370 um within 2.5 mm); in session 19 a
+# goal 1.8 mm away, the needle 0.2 mm up, dragged the tip over a vein; from 0.35 mm, of 8 goals 88-291 px away
+# 7 ended in the hold in the lumen and 1 at the insertion cap (throwaway script, shipped networks)
+FAR_PX = 320
 
 
 def vessel_contrast(image: np.ndarray, px) -> float:
