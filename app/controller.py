@@ -50,6 +50,9 @@ RECORD_AFTER_STOP_S = 5.0  # a stopped procedure's recording goes on this long, 
 # the tip over the tissue (session 19).  On the default eye the tissue within 1.5 / 2 mm of the tip rises
 # up to 160 / 250 um above the tissue under it (the cup and its vessels)
 BENCH_TIP_HEIGHT_M = 0.35e-3
+# outside a procedure the tip network runs at 10 Hz (the overlay only): with it at every frame an idle
+# console with the shipped networks kept both cores of a 2-core machine busy (session 19)
+IDLE_DETECT_PERIOD_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -155,7 +158,8 @@ class Controller(SnapshotThread):
         operator_preposition(world, world.tip_pose.translation[:2], np.random.default_rng(scenario.seed), (0.0, 0.0),
                              (BENCH_TIP_HEIGHT_M, BENCH_TIP_HEIGHT_M))
         tip, contact, puncture = self._detectors(world)
-        return world, ProcedureLoop(world.robot, world.camera, tip, contact, puncture, self._params, kin=world.kin)
+        return world, ProcedureLoop(world.robot, world.camera, tip, contact, puncture, self._params, kin=world.kin,
+                                    idle_detect_period_s=IDLE_DETECT_PERIOD_S)
 
     # ----------------------------------------------------------- thread API
     def close(self) -> None:

@@ -103,3 +103,29 @@ def test_mpc_replans_keep_a_slow_insertion_at_its_planned_speed():
     assert np.linalg.norm(path[-1] - goal) < 5e-6
     off_line = np.linalg.norm(np.cross(path - start, goal - start), axis=1) / np.linalg.norm(goal - start)
     assert off_line.max() < 10e-6
+
+
+def test_outside_a_procedure_the_tip_is_detected_at_the_idle_rate_and_on_every_frame_of_one():
+    from rvc.procedure.loop import ProcedureLoop
+    from rvc.procedure.navigation import Phase
+    from rvc.sim.world import SimWorld
+
+    world = SimWorld(load_scenario())
+    tip, contact, puncture = oracle_detectors(world)
+    seen = []
+    detect = tip.detect
+    tip.detect = lambda frame: (seen.append(frame.t), detect(frame))[1]
+    loop = ProcedureLoop(world.robot, world.camera, tip, contact, puncture, kin=world.kin, idle_detect_period_s=0.1)
+    frames = []
+    loop.run(world.step, world.clock.now, lambda lp: (frames.append(lp.records[-1]["t"]), False)[1], 1.0)
+    assert loop.state.phase is Phase.IDLE and len(frames) >= 28
+    assert 9 <= len(seen) <= 11  # 10 Hz of the 30 Hz frames
+    assert np.all(np.diff(seen) >= 0.1 - 1e-9)
+    loop.set_goal((320.0, 240.0))
+    loop.set_rcm()
+    loop.request("start")
+    n0, frames[:] = len(seen), []
+    loop.run(world.step, world.clock.now, lambda lp: (frames.append(lp.records[-1]["t"]), False)[1], 0.5)
+    assert loop.state.phase is Phase.ALIGN and len(seen) - n0 == len(frames)  # the Start frame on: every frame
+    with pytest.raises(ValueError, match="idle_detect_period_s"):
+        ProcedureLoop(world.robot, world.camera, tip, contact, puncture, kin=world.kin, idle_detect_period_s=-1.0)

@@ -55,7 +55,14 @@ class ProcedureLoop:
     def __init__(self, robot: Robot, camera: Microscope, tip: TipDetector, contact: ContactDetector,
                  puncture: PunctureDetector, params: nav.ProcedureParams | None = None,
                  kin: SherKinematics | None = None, optimizer: RcmTrajectoryOptimizer | None = None,
-                 image_size: tuple[int, int] = (640, 480), limits: SafetyLimits | None = None):
+                 image_size: tuple[int, int] = (640, 480), limits: SafetyLimits | None = None,
+                 idle_detect_period_s: float = 0.0):
+        """``idle_detect_period_s``: outside a procedure (idle, ready) the tip is detected at most this
+        often and the last estimate shown in between (the console: the tip network is most of a frame's
+        computing, and before Start it only feeds the overlay); 0 detects on every frame.  A frame
+        that carries an operator request, and every frame of a procedure, is always detected."""
+        if not (np.isfinite(idle_detect_period_s) and idle_detect_period_s >= 0):
+            raise ValueError(f"idle_detect_period_s must be finite and >= 0, got {idle_detect_period_s!r}")
         self.robot, self.camera = robot, camera
         self.tip_detector, self.contact_detector, self.puncture_detector = tip, contact, puncture
         self.params = params or nav.ProcedureParams()
@@ -83,6 +90,8 @@ class ProcedureLoop:
         self.last_frame = None  # the newest processed camera frame (recordings)
         self._qd_sent = np.zeros(5)
         self._last_tip = None
+        self.idle_detect_period_s = float(idle_detect_period_s)
+        self._idle_tip: TipEstimate | None = None  # the last detection outside a procedure
         self._ncc = None
         self._slide = None
         self._retreat = None
@@ -289,7 +298,12 @@ class ProcedureLoop:
 
     def _process(self, frame, js, request: str | None) -> dict:
         p = self.params
-        tip = self.tip_detector.detect(frame)
+        idle = self.state.phase in (nav.Phase.IDLE, nav.Phase.READY) and request is None
+        if idle and self._idle_tip is not None and frame.t - self._idle_tip.t < self.idle_detect_period_s:
+            tip = self._idle_tip
+        else:
+            tip = self.tip_detector.detect(frame)
+            self._idle_tip = tip if idle else None
         around = (self._last_tip.u, self._last_tip.v) if self._last_tip is not None else (tip.u, tip.v)
         self._cover = tip_cover(frame.image, around)
         if self._cover:  # the tip is unseen under glare or blood whatever the network says, the puncture cues blind
