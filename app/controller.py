@@ -29,7 +29,7 @@ from rvc.procedure.loop import JOG_SPEED_MAX_M_S, ProcedureLoop
 from rvc.procedure.navigation import Phase, ProcedureParams
 from rvc.procedure.recording import ProcedureRecorder, new_recording_folder
 from rvc.sim.world import SimWorld
-from rvc.trials.campaign import operator_preposition, real_detectors
+from rvc.trials.campaign import bench_start, real_detectors
 
 CONTROL_DT = 0.004  # 250 Hz control ticks
 MAX_LAG_S = 0.1  # sim time caught up per wake-up at most; beyond that the sim falls behind
@@ -43,13 +43,6 @@ JOG_DIRECTIONS = {"X-": ((-1, 0, 0), False), "X+": ((1, 0, 0), False), "Y-": ((0
                   "Y+": ((0, 1, 0), False), "Up": ((0, 0, 1), False), "Down": ((0, 0, -1), False),
                   "Needle in": ((0, 0, 1), True), "Needle out": ((0, 0, -1), True)}
 RECORD_AFTER_STOP_S = 5.0  # a stopped procedure's recording goes on this long, then ends (the stop stays)
-# the simulated bench is handed over as a lab hands it to the surgeon (paper, experiments: the needle brought
-# roughly above the retina before the clicks): the tip this far above the tissue under it, near the
-# microscope's focus.  From the SHER's home pose (0.8 mm up, blurred) the tip network locked onto a static
-# retinal feature and the procedure could not start; 0.2 mm up, an alignment to a vein 1.8 mm away dragged
-# the tip over the tissue (session 19).  On the default eye the tissue within 1.5 / 2 mm of the tip rises
-# up to 160 / 250 um above the tissue under it (the cup and its vessels)
-BENCH_TIP_HEIGHT_M = 0.35e-3
 # outside a procedure the tip network runs at 10 Hz (the overlay only): with it at every frame an idle
 # console with the shipped networks kept both cores of a 2-core machine busy (session 19)
 IDLE_DETECT_PERIOD_S = 0.1
@@ -155,8 +148,7 @@ class Controller(SnapshotThread):
 
     def _bench(self, scenario: Scenario) -> tuple[SimWorld, ProcedureLoop]:
         world = SimWorld(scenario)
-        operator_preposition(world, world.tip_pose.translation[:2], np.random.default_rng(scenario.seed), (0.0, 0.0),
-                             (BENCH_TIP_HEIGHT_M, BENCH_TIP_HEIGHT_M))
+        bench_start(world)
         tip, contact, puncture = self._detectors(world)
         return world, ProcedureLoop(world.robot, world.camera, tip, contact, puncture, self._params, kin=world.kin,
                                     idle_detect_period_s=IDLE_DETECT_PERIOD_S)
@@ -201,7 +193,8 @@ class Controller(SnapshotThread):
         """A fresh simulated eye (``scenario``: a new seed, or another shipped scenario) in place of
         this one, only outside a procedure with the robot at rest.  It is built in the caller's thread
         (loading the networks takes a while) and swapped in between ticks; the robot starts at its
-        bench pose over the new eye (:data:`BENCH_TIP_HEIGHT_M`) and the goal and RCM point are to be set again."""
+        bench pose over the new eye (:func:`rvc.trials.campaign.bench_start`) and the goal and RCM point are to be
+        set again."""
         world, loop = self._bench(scenario)
 
         def swap(lp: ProcedureLoop) -> None:

@@ -509,9 +509,12 @@ def _trials(args) -> int:
         args.per_eye = {"autonomous": 6, "assisted": 8, "freehand": 2}[args.mode]
     if args.eyes < 1 or args.per_eye < 1 or args.jobs < 1:
         raise ValueError("--eyes, --per-eye and --jobs must be at least 1")
-    mpc = "none" if args.no_mpc else "all" if args.mpc else "paper"
+    if args.protocol == "console" and args.mode != "autonomous":
+        raise ValueError("--protocol console starts autonomous trials from the console's bench; the operator "
+                         "modes have their own start")
+    mpc = "none" if args.no_mpc else "all" if args.mpc or args.protocol == "console" else "paper"
     s = run_campaign(load_scenario(args.scenario), args.eyes, args.per_eye, mpc, args.jobs, Path(args.out), args.mode,
-                     int8=args.int8, network_stops=args.network_stops, device=_device(args))
+                     int8=args.int8, network_stops=args.network_stops, device=_device(args), protocol=args.protocol)
     fmt = lambda d: "-" if d is None else f"mean {d['mean']:.1f}, max {d['max']:.1f}"  # noqa: E731
     print(f"{s['n_success']}/{s['n_trials']} success, {s['double_punctures']} double punctures, {s['aborted']} aborted; "
           f"xy error um {fmt(s['xy_error_um'])} (paper 9 / 16); RCM error um {fmt(s['rcm_error_um'])} (paper max 22); "
@@ -701,6 +704,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--no-mpc", action="store_true", help="every trial without MPC")
     g.add_argument("--mpc", action="store_true", help="every trial with MPC (default: the first half without)")
     c.add_argument("--jobs", type=int, default=1, help="eyes run in parallel processes")
+    c.add_argument("--protocol", choices=["paper", "console"], default="paper",
+                   help="paper: before each trial the operator brings the needle near the target (the paper's "
+                        "experiments); console: the needle starts where the console hands it over and each next "
+                        "site is clicked from where the last one's retraction left it, every trial with MPC")
     c.add_argument("--int8", action="store_true", help="the tip network quantised to int8 (faster; models/tip_net.md)")
     c.add_argument("--network-stops", action="store_true",
                    help="the puncture network's fire ends the insertion, as in the paper (default: it advises; the "

@@ -129,3 +129,24 @@ def test_outside_a_procedure_the_tip_is_detected_at_the_idle_rate_and_on_every_f
     assert loop.state.phase is Phase.ALIGN and len(seen) - n0 == len(frames)  # the Start frame on: every frame
     with pytest.raises(ValueError, match="idle_detect_period_s"):
         ProcedureLoop(world.robot, world.camera, tip, contact, puncture, kin=world.kin, idle_detect_period_s=-1.0)
+
+
+@pytest.mark.slow
+def test_the_console_protocol_starts_from_the_bench_and_clicks_each_site_after_the_last_retraction():
+    from rvc.trials.campaign import BENCH_TIP_HEIGHT_M
+
+    seen = {}
+
+    def watch(world, lp):
+        if "start" not in seen:  # the first frame of the first trial: where the bench left the needle
+            tip = world.tip_pose.translation
+            seen["start"] = tip[2] - world.eye.surface_z(tip[:2])
+
+    trials = run_eye(load_scenario(), eye=0, per_eye=2, mpc_from=0, detectors=oracle_detectors, protocol="console",
+                     on_frame=watch)
+    assert seen["start"] == pytest.approx(BENCH_TIP_HEIGHT_M, abs=10e-6)
+    assert [t["protocol"] for t in trials] == ["console", "console"] and all(t["mpc"] for t in trials)
+    for t in trials:
+        assert t["outcome"] == "hold" and t["in_lumen"] and t["success"], t["message"]
+    with pytest.raises(ValueError, match="unknown protocol 'bench'"):
+        run_eye(load_scenario(), eye=0, per_eye=1, mpc_from=0, detectors=oracle_detectors, protocol="bench")

@@ -36,6 +36,7 @@ SUCCESS_XY_UM = 30.0
 EDGE_PX = 60  # simulated clicks stay this far inside the image
 SPARE_EYES = 5
 CLICK_MIN_COS = (0.7, 0.5)  # a clicked vein runs within 45 degrees of the needle heading, failing that 60
+PROTOCOLS = ("paper", "console")  # how each trial starts: run_eye
 NO_MPC_PARAMS = dict(mpc=False, align_speed_m_s=0.25e-3, lower_speed_m_s=0.1e-3)
 
 
@@ -75,6 +76,22 @@ def simulated_click(world: SimWorld, rng: np.random.Generator,
             k = int(rng.integers(len(points)))
             return points[k], np.array(pixels[k])
     raise RuntimeError(f"eye seed {world.scenario.seed}: no vein in view runs along the needle")
+
+
+# the simulated bench is handed over as a lab hands it to the surgeon (paper, experiments: the needle brought
+# roughly above the retina before the clicks): the tip this far above the tissue under it, near the
+# microscope's focus.  From the SHER's home pose (0.8 mm up, blurred) the tip network locked onto a static
+# retinal feature and the console's procedure could not start; 0.2 mm up, an alignment to a vein 1.8 mm away
+# dragged the tip over the tissue (session 19).  On the default eye the tissue within 1.5 / 2 mm of the tip
+# rises up to 160 / 250 um above the tissue under it (the cup and its vessels)
+BENCH_TIP_HEIGHT_M = 0.35e-3
+
+
+def bench_start(world: SimWorld) -> None:
+    """The console's start (and the ``console`` protocol's): the needle lowered from the SHER's home pose
+    to :data:`BENCH_TIP_HEIGHT_M` above the tissue under it."""
+    operator_preposition(world, world.tip_pose.translation[:2], np.random.default_rng(world.scenario.seed), (0.0, 0.0),
+                         (BENCH_TIP_HEIGHT_M, BENCH_TIP_HEIGHT_M))
 
 
 def operator_preposition(world: SimWorld, target: np.ndarray, rng: np.random.Generator, distance_m: tuple[float, float],
@@ -275,11 +292,16 @@ def eye_world(scenario: Scenario, eye: int) -> SimWorld:
 def run_eye(scenario: Scenario, eye: int, per_eye: int, mpc_from: int, detectors: Callable = real_detectors,
             params: ProcedureParams | None = None, progress: Callable[[dict], None] | None = None,
             mode: str = "autonomous", video_dir: Path | None = None,
-            on_frame: Callable[[SimWorld, ProcedureLoop], None] | None = None) -> list[dict]:
+            on_frame: Callable[[SimWorld, ProcedureLoop], None] | None = None, protocol: str = "paper") -> list[dict]:
     """``per_eye`` trials back to back on eye number ``eye``; trials ``>= mpc_from`` (campaign-wide index) use MPC.
     ``mode`` ``assisted`` or ``freehand``: the modelled surgeon performs them (:mod:`rvc.trials.operators`).
     ``video_dir``: each autonomous trial's video goes to ``trial_NN.mp4`` there; ``on_frame`` is called
-    after every processed frame of an autonomous trial."""
+    after every processed frame of an autonomous trial.  ``protocol`` ``paper``: before each trial the
+    operator brings the needle near the target (the paper's experiments); ``console``: the needle starts
+    where the console hands it over (:func:`bench_start`) and each next site is clicked from where the
+    last one's retraction left it, as a console user does."""
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {protocol!r}; expected one of {', '.join(PROTOCOLS)}")
     world = eye_world(scenario, eye)
     if mode != "autonomous":
         return _run_operator_eye(world, scenario, eye, per_eye, mode, progress)
@@ -288,6 +310,8 @@ def run_eye(scenario: Scenario, eye: int, per_eye: int, mpc_from: int, detectors
     loop = ProcedureLoop(world.robot, world.camera, tip, contact, puncture, dataclasses.replace(base, mpc=True),
                          kin=world.kin)
     rng = np.random.default_rng([scenario.seed, eye, 0xC1])
+    if protocol == "console":
+        bench_start(world)
     world.step(0.1)
     results = []
     for k in range(per_eye):
@@ -295,10 +319,12 @@ def run_eye(scenario: Scenario, eye: int, per_eye: int, mpc_from: int, detectors
         mpc = index >= mpc_from
         loop.params = base if mpc else dataclasses.replace(base, **NO_MPC_PARAMS)
         target, goal = simulated_click(world, rng)
-        operator_preposition(world, target, rng, (0.4e-3, 1.0e-3) if mpc else (0.15e-3, 0.4e-3))
+        if protocol == "paper":
+            operator_preposition(world, target, rng, (0.4e-3, 1.0e-3) if mpc else (0.15e-3, 0.4e-3))
         video = None if video_dir is None else Path(video_dir) / f"trial_{index:02d}.mp4"
         r = run_trial(world, loop, goal, index, target_m=target, video=video,
                       on_frame=None if on_frame is None else lambda lp: on_frame(world, lp))
+        r["protocol"] = protocol
         results.append(r)
         if progress:
             progress(r)
@@ -378,6 +404,7 @@ def summarize(trials: list[dict], wall_s: float) -> dict:
         "puncture_overshoot_dz_um": _stats(dz),
         "failures": dict(Counter(c for c in map(failure_cause, trials) if c is not None).most_common()),
         "mode": trials[0].get("mode", "autonomous") if trials else "autonomous",
+        "protocol": trials[0].get("protocol", "paper") if trials else "paper",
         "realtime_factor": sim_s / wall_s if wall_s > 0 else None,
         "wall_s": wall_s,
     }
@@ -396,14 +423,13 @@ def write_campaign(trials: list[dict], summary: dict, out: Path) -> None:
 
 
 def _eye_job(args):
-    scenario, eye, per_eye, mpc_from, threads, mode, video_dir, int8, network_stops, device = args
+    scenario, eye, per_eye, mpc_from, threads, mode, video_dir, int8, network_stops, device, protocol = args
     import torch
 
     torch.set_num_threads(threads)
     return run_eye(scenario, eye, per_eye, mpc_from,
                    functools.partial(real_detectors, int8=int8, network_stops=network_stops, device=device),
-                   progress=_print_trial,
-                   mode=mode, video_dir=video_dir)
+                   progress=_print_trial, mode=mode, video_dir=video_dir, protocol=protocol)
 
 
 def _print_trial(r: dict) -> None:
@@ -417,17 +443,20 @@ def _print_trial(r: dict) -> None:
 
 def run_campaign(scenario: Scenario, eyes: int, per_eye: int, mpc: str, jobs: int, out: Path,
                  mode: str = "autonomous", int8: bool = False, network_stops: bool = False,
-                 device: str | None = None) -> dict:
+                 device: str | None = None, protocol: str = "paper") -> dict:
     """``mpc``: ``paper`` (first half without MPC), ``all`` or ``none``; ``mode``: autonomous, assisted, freehand;
     ``int8``: the tip network quantised; ``network_stops``: the puncture network's fire ends insertions;
-    ``device``: where the networks run (:func:`rvc.perception.device.resolve_device`)."""
+    ``device``: where the networks run (:func:`rvc.perception.device.resolve_device`); ``protocol``: how
+    each trial starts (:func:`run_eye`)."""
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {protocol!r}; expected one of {', '.join(PROTOCOLS)}")
     n = eyes * per_eye
     mpc_from = {"paper": n // 2, "all": 0, "none": n}[mpc]
     wall0 = time.perf_counter()
     video_dir = Path(out) / "recordings"
     video_dir.mkdir(parents=True, exist_ok=True)
     jobs_args = [(scenario, e, per_eye, mpc_from, max(1, 2 // max(jobs, 1)), mode, video_dir, int8,
-                  network_stops, device) for e in range(eyes)]
+                  network_stops, device, protocol) for e in range(eyes)]
     if jobs > 1:
         import multiprocessing as mp
 
