@@ -110,3 +110,12 @@ def test_tip_training_on_the_gpu_writes_cpu_weights(tmp_path):
     state = torch.load(tmp_path / "tip.pt", weights_only=True)
     assert all(v.device.type == "cpu" for v in state.values())
     load_weights(TipNet(), tmp_path / "tip.pt")
+
+
+def test_the_perception_benchmark_names_the_device_it_timed(capsys):
+    from rvc.cli import _bench_perception
+
+    frames = [(_frame(k).image, (320.0, 240.0)) for k in range(3)]
+    out = _bench_perception(frames, threads=1, device="cpu")
+    assert out["device"] == "cpu" and out["frames"] == 3 and out["tip_ms"] > 0 and out["frame_ms"] > out["tip_ms"]
+    assert "networks on cpu" in capsys.readouterr().out
