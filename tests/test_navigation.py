@@ -204,16 +204,14 @@ def test_an_insertion_cap_with_the_tip_moving_as_the_robot_moved_it_goes_back_an
     end = c0 + 95e-6 * AXIS  # the tip went where the robot took it: 95 um * cos 25 deg * 136 px/mm = 11.7 px
     s, c = nav.step(s, obs(1.5, px=(320.0 + 11.0, 240.0), xyz=end, motion_done=True), P)
     assert s.phase is Phase.ALIGN and s.event == "retry" and "not on the vein" in s.message and s.retries == 1
-    # back along the needle to the contact point first (a move across the axis from the cap cut the far wall
-    # of a vessel the tip had entered unseen), then up: re-aligning on the tissue drags the tip over it
-    assert c.motion == "move" and np.allclose(c.waypoint, c0)
+    # out of the tissue along the needle, as Retract does (a move across the axis, or a re-alignment with the
+    # tip still in a vessel it had entered unseen, cut the far wall); re-aligning on the tissue drags the tip
+    up = end - P.retract_m * AXIS
+    assert c.motion == "move" and np.allclose(c.waypoint, up)
     assert s.contact_xyz is None and s.lifting and s.rearm
     s, c = nav.step(s, obs(1.6, xyz=end, motion_done=False, contact=True), P)
     assert s.phase is Phase.ALIGN and c.motion == "none"  # the old template's drop is no contact meanwhile
-    s, c = nav.step(s, obs(1.65, xyz=c0, contact=True), P)
-    up = c0 + [0, 0, P.drift_lift_m]
-    assert c.motion == "move" and np.allclose(c.waypoint, up) and s.lifting and s.lift_to is None
-    # above the contact point: re-aligned on settled frames, then lowering with a new NCC template
+    # out: re-aligned on settled frames, then lowering with a new NCC template
     s, cmds = run(s, [obs(1.7 + 0.02 * k, xyz=up, contact=True) for k in range(4)])
     assert [c.start_contact for c in cmds] == [False, False, True, False]  # aligned on the third settled frame
     assert s.phase is Phase.CONTACT and not s.rearm  # then the new template's own drop is contact again

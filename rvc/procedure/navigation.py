@@ -200,7 +200,6 @@ class NavState:
     contact_armed: bool = False
     drift_z: float | None = None  # kinematic tip height where the last drift during the lowering was seen
     lifting: bool = False  # lifting off before a re-alignment
-    lift_to: np.ndarray | None = None  # where the lift goes once the retry's withdrawal along the needle has ended
     servo_gain: float = 1.0  # share of the servo step taken (halved after each overshoot of the goal)
     settled_err: tuple[float, float] | None = None  # goal minus the settled tip pixel before the last step
     probe: tuple = ()  # ((robot x, y), settled tip px) where the Jacobian probe started and after each move
@@ -298,7 +297,7 @@ def step(state: NavState, obs: Observation, params: ProcedureParams) -> tuple[Na
                        start_xy=(float(obs.tip_xyz[0]), float(obs.tip_xyz[1])),
                        rearm=False, insert_from=None,
                        servo=restart_reference(state.servo), recent_px=(), contact_armed=False,
-                       drift_z=None, lifting=False, lift_to=None)
+                       drift_z=None, lifting=False)
     if req == "retract":
         if state.phase not in (Phase.HOLD, Phase.ABORTED):
             return dataclasses.replace(state, message="retract is for after a hold or an abort"), Command()
@@ -360,8 +359,6 @@ def _align(state: NavState, obs: Observation, params: ProcedureParams):
     if state.lifting:  # off the tissue before servoing (a lift-off is not a contact)
         if not obs.motion_done:
             return state, Command()
-        if state.lift_to is not None:  # the retry's withdrawal along the needle is done: now up
-            return _move(dataclasses.replace(state, lift_to=None), state.lift_to, params.lower_speed_m_s)
         state = dataclasses.replace(state, lifting=False, recent_px=())
     elif state.contact_armed and obs.contact and not state.rearm:  # contact while re-aligning during the lowering
         return _contact_found(state, obs, "NCC drop")
@@ -495,7 +492,7 @@ def _lower(state: NavState, obs: Observation, params: ProcedureParams):
 def _lift_off(state: NavState, obs: Observation, z: float, params: ProcedureParams):
     """A forward drift: lift ``drift_lift_m`` before re-aligning (servoing XY on tissue drags it)."""
     state = _enter(state, Phase.ALIGN, obs.t, "drift", servo=restart_reference(state.servo), drift_z=z,
-                   lifting=True, lift_to=None)
+                   lifting=True)
     return _move(state, obs.tip_xyz + np.array([0, 0, params.drift_lift_m]), params.lower_speed_m_s)
 
 
@@ -571,21 +568,21 @@ def _free_tip_ratio(state: NavState, obs: Observation, params: ProcedureParams) 
 
 
 def _retry(state: NavState, obs: Observation, params: ProcedureParams, ratio: float):
-    """The insertion cap with the tip free (``_free_tip_ratio``): back along the needle's axis to where
-    contact was seen, then ``drift_lift_m`` up, re-align, and lower again with a new NCC template, once
-    per ``insertion_retries``.  Lifted, as before a forward drift's re-alignment: contact is seen with the
-    tip already pressing (tens of um past the first touch), and servoing XY there dragged the tip over
-    the tissue in stick-slip until the re-alignment's limit (two of the four retries of session 17's
-    campaigns, out/trials_s17_8_retry trials 30 and 31).  Along the axis first: the ratio can take a tip
-    that entered the lumen unseen for a free one, and session 18's straight line from the cap to above the
-    contact point, across the needle's axis, cut the far wall (session 19, out/trials_s19_console trial 10)."""
+    """The insertion cap with the tip free (``_free_tip_ratio``): out of the tissue along the needle, as
+    Retract does (``retract_m``), re-align from there and lower again with a new NCC template, once per
+    ``insertion_retries``.  Off the tissue before re-aligning: contact is seen with the tip already
+    pressing (tens of um past the first touch), and servoing XY there dragged the tip over the tissue
+    in stick-slip until the re-alignment's limit (out/trials_s17_8_retry trials 30 and 31).  Along the
+    needle, and out: the ratio can take a tip that entered the lumen unseen for a free one; session 18's
+    straight line from the cap to 80 um above the contact point crossed the needle's axis and cut the
+    vessel's far wall (out/trials_s19_console trial 10), and so did the re-alignment after a withdrawal
+    to the contact point and a lift, the tip still inside the vein re-expanded around it
+    (out/trials_s19_console_axial trial 10)."""
     why = (f"insertion cap without a puncture, the tip moving with the robot ({ratio:.2f} of its travel): "
-           "not on the vein; back along the needle and above the contact point to lower again")
-    up = state.contact_xyz + np.array([0, 0, params.drift_lift_m])
-    state = _enter(state, Phase.ALIGN, obs.t, "retry", message=why, retries=state.retries + 1, drift_z=None,
-                   lifting=True, lift_to=up, rearm=True, insert_from=None, servo=restart_reference(state.servo))
-    back = state.contact_xyz
-    return _move(dataclasses.replace(state, contact_xyz=None), back, params.retract_speed_m_s)
+           "not on the vein; out along the needle to lower again")
+    state = _enter(state, Phase.ALIGN, obs.t, "retry", message=why, retries=state.retries + 1, contact_xyz=None,
+                   drift_z=None, lifting=True, rearm=True, insert_from=None, servo=restart_reference(state.servo))
+    return _move(state, obs.tip_xyz - params.retract_m * obs.tip_axis, params.retract_speed_m_s)
 
 
 def _puncture(state: NavState, obs: Observation, params: ProcedureParams):
