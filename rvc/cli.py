@@ -95,7 +95,7 @@ def _bench_perception(frames, threads: int, device: str = "cpu") -> dict:
     from rvc.perception.retina_motion import RetinaMotion
     from rvc.perception.tip_detector import TipDetector
     from rvc.perception.device import describe
-    from rvc.perception.tip_net import bf16_supported, image_tensor
+    from rvc.perception.tip_net import image_tensor, inference_bf16
     from rvc.perception.weights import load_weights
     from rvc.types import Frame
 
@@ -110,7 +110,7 @@ def _bench_perception(frames, threads: int, device: str = "cpu") -> dict:
     ncc = NccContactDetector(card.get("gamma", 0.18), card.get("template_px", 48), card.get("roi_px", 128))
     shipped = PUNCTURE_WEIGHTS.is_file()
     puncture = (load_weights(PunctureNet(), PUNCTURE_WEIGHTS) if shipped else PunctureNet().eval()).for_inference(
-        None if on_cpu else False).to(tip.device)
+        None, tip.device)
     ms = {"tip": [], "tip_int8": [], "ncc": [], "retina": [], "puncture": []}
     around, hidden = frames[0][1], None
     ncc.start(frames[0][0], around)
@@ -138,7 +138,7 @@ def _bench_perception(frames, threads: int, device: str = "cpu") -> dict:
     frame_ms = med["tip_ms"] + med["ncc_ms"] + med["retina_ms"] + share * med["puncture_ms"]
     out = {**med, "puncture_share": share, "frame_ms": frame_ms, "budget_ms": 1e3 / SOURCE_HZ,
            "ratio_to_budget": frame_ms / (1e3 / SOURCE_HZ), "frames": len(frames), "torch_threads": torch.get_num_threads(),
-           "device": describe(tip.device), "tip_precision": tip.precision, "puncture_bf16": on_cpu and bf16_supported(),
+           "device": describe(tip.device), "tip_precision": tip.precision, "puncture_bf16": inference_bf16(None, tip.device),
            "frame_ms_tip_int8": frame_ms - med["tip_ms"] + med["tip_int8_ms"] if tip8 is not None else None,
            "puncture_weights": str(PUNCTURE_WEIGHTS) if shipped else "random init (no shipped weights: timing only)"}
     print(f"perception: tip {med['tip_ms']:.1f} ms + NCC {med['ncc_ms']:.2f} ms + retina motion {med['retina_ms']:.2f} ms"

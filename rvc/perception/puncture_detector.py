@@ -68,8 +68,7 @@ class PunctureDetector:
         if consecutive < 1:
             raise ValueError(f"consecutive must be >= 1, got {consecutive!r}")
         self.device = resolve_device(device)
-        net = load_weights(PunctureNet(), weights or DEFAULT_WEIGHTS)
-        self.net = net.for_inference(bf16 if self.device.type == "cpu" else False).to(self.device)
+        self.net = load_weights(PunctureNet(), weights or DEFAULT_WEIGHTS).for_inference(bf16, self.device)
         self.threshold, self.consecutive, self.stops_insertion = threshold, consecutive, bool(stops_insertion)
         self.reset()
 

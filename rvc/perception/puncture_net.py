@@ -95,13 +95,13 @@ class PunctureNet(nn.Module):
         seq, hidden = self.gru(feat, hidden)
         return torch.sigmoid(self.head(seq)[:, 0, 0]), hidden
 
-    def for_inference(self, bf16: bool | None = None) -> "PunctureNet":
+    def for_inference(self, bf16: bool | None = None, device: torch.device | None = None) -> "PunctureNet":
         """An inference-only copy for :meth:`step` (issue 3, part 6: the 7 Hz step on a CPU): the
         encoder's BatchNorms folded into its convolutions, channels_last, bfloat16 where native
         (:func:`rvc.perception.tip_net.for_inference`); same outputs up to rounding."""
         net = copy.deepcopy(self).eval()
-        net.encoder = for_inference(net.encoder, bf16)
-        return net
+        net.encoder = for_inference(net.encoder, bf16, device)
+        return net if device is None else net.to(device)
 
 
 def step_bce(logits, labels, mask=None) -> torch.Tensor:

@@ -122,7 +122,7 @@ def cache_features(net: PunctureNet, events: list[PunctureEvent], looks: int, rn
     rendered, each further one a random :func:`augment_clip` look of the whole event; the encoder
     runs on ``device`` (default the CPU)."""
     device = device or torch.device("cpu")
-    fast = net.for_inference(None if device.type == "cpu" else False).to(device)
+    fast = net.for_inference(None, device)
     out, t0 = [], time.time()
     for i, ev in enumerate(events):
         per_look = []

@@ -14,7 +14,7 @@ import torch
 
 from rvc.perception.device import resolve_device
 from rvc.perception.int8 import int8_supported, quantized, ranges_path
-from rvc.perception.tip_net import TipNet, bf16_supported, decode, for_inference, image_tensor
+from rvc.perception.tip_net import TipNet, decode, for_inference, image_tensor, inference_bf16
 from rvc.perception.weights import load_weights
 from rvc.types import Frame, TipEstimate
 
@@ -35,8 +35,7 @@ class TipDetector:
         if roi_px % 32:
             raise ValueError(f"roi_px must be a multiple of 32, got {roi_px}")
         self.device = resolve_device(device)
-        on_cpu = self.device.type == "cpu"
-        if int8 and not on_cpu:
+        if int8 and self.device.type != "cpu":
             raise ValueError(f"the int8 tip network runs on the CPU only, not on {self.device}: drop int8 or use "
                              "device cpu")
         weights = Path(weights or DEFAULT_WEIGHTS)
@@ -46,9 +45,8 @@ class TipDetector:
                 raise RuntimeError("this PyTorch build has no x86 int8 kernels: run the tip network in float")
             self.net, self.precision = quantized(net, ranges_path(weights)), "int8"
         else:
-            use_bf16 = on_cpu and (bf16_supported() if bf16 is None else bf16)
-            self.net = for_inference(net, use_bf16).to(self.device)
-            self.precision = "bfloat16" if use_bf16 else "float32"
+            self.net = for_inference(net, bf16, self.device)
+            self.precision = "bfloat16" if inference_bf16(bf16, self.device) else "float32"
         self.roi_px = roi_px
         self.reacquire_below = reacquire_below
         self.last: TipEstimate | None = None

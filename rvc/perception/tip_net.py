@@ -77,7 +77,7 @@ def image_tensor(image: np.ndarray, device: torch.device | None = None) -> torch
     """H x W x 3 uint8 RGB -> (1, 3, H, W) float in [0, 1], channels_last (the permuted view keeps it),
     on ``device`` (the uint8 pixels are sent, a quarter of the float bytes)."""
     pixels = torch.from_numpy(np.ascontiguousarray(image))
-    if device is not None and device.type != "cpu":
+    if device is not None:
         pixels = pixels.to(device, non_blocking=True)
     return pixels.permute(2, 0, 1)[None].float() / 255.0
 
@@ -88,15 +88,22 @@ def bf16_supported() -> bool:
     return torch.backends.mkldnn.is_available() and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
-def for_inference(net: nn.Module, bf16: bool | None = None) -> nn.Module:
-    """An inference-only copy of ``net`` (issue 3, part 6: real time on a CPU): every
-    BatchNorm folded into the convolution before it (``torch.fx`` fuse), the weights in
-    channels_last, the memory order oneDNN's CPU convolutions run fastest in (an image
-    permuted from H x W x 3 already is), and in bfloat16 where the CPU has it natively
-    (``bf16`` None: :func:`bf16_supported`).  The copy takes float32 input and returns
-    float32 output; same outputs up to rounding."""
+def inference_bf16(bf16: bool | None, device: torch.device | None = None) -> bool:
+    """Whether an inference copy runs in bfloat16: only on the CPU (``device`` None or cpu), and there
+    where asked, or where it is native (``bf16`` None: :func:`bf16_supported`); float32 on a GPU."""
+    on_cpu = device is None or device.type == "cpu"
+    return on_cpu and (bf16_supported() if bf16 is None else bool(bf16))
+
+
+def for_inference(net: nn.Module, bf16: bool | None = None, device: torch.device | None = None) -> nn.Module:
+    """An inference-only copy of ``net`` on ``device`` (default the CPU; issue 3, part 6: real time
+    on a CPU): every BatchNorm folded into the convolution before it (``torch.fx`` fuse), the weights
+    in channels_last, the memory order oneDNN's CPU convolutions run fastest in (an image permuted
+    from H x W x 3 already is), and in bfloat16 by :func:`inference_bf16`.  The copy takes float32
+    input and returns float32 output; same outputs up to rounding."""
     fused = fuse(copy.deepcopy(net).eval()).to(memory_format=torch.channels_last)
-    return _Bf16(fused) if (bf16_supported() if bf16 is None else bf16) else fused
+    fast = _Bf16(fused) if inference_bf16(bf16, device) else fused
+    return fast if device is None else fast.to(device)
 
 
 class _Bf16(nn.Module):

@@ -104,7 +104,7 @@ class ProcedureParams:
     max_insertion_m: float = 100e-6
     # at that cap without a puncture, with the tip having moved in the image as the robot moved it (the
     # needle not held by a vessel wall: the contact was declared above the tissue, or the tip skated off the
-    # vein), back to above where contact was seen and lower again, this many times.  At the five insertion caps of
+    # vein), out of the tissue along the needle and lower again, this many times.  At the five insertion caps of
     # an eight-eye campaign (out/trials_s17_8) the tip's image motion over the insertion was 0.8-1.2 of what
     # the robot's travel explains through the Broyden Jacobian; every insertion that punctured ended with
     # the estimate fallen back along the needle (negative)

@@ -40,6 +40,11 @@ PROTOCOLS = ("paper", "console")  # how each trial starts: run_eye
 NO_MPC_PARAMS = dict(mpc=False, align_speed_m_s=0.25e-3, lower_speed_m_s=0.1e-3)
 
 
+def _check_protocol(protocol: str) -> None:
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {protocol!r}; expected one of {', '.join(PROTOCOLS)}")
+
+
 def real_detectors(world: SimWorld, int8: bool = False, network_stops: bool = False, device: str | None = None):
     """The shipped perception: tip network (``int8``: quantised, models/tip_net.md), NCC contact detector
     (tuned card), puncture network (``network_stops``: its fire ends the insertion; otherwise it advises);
@@ -300,8 +305,7 @@ def run_eye(scenario: Scenario, eye: int, per_eye: int, mpc_from: int, detectors
     operator brings the needle near the target (the paper's experiments); ``console``: the needle starts
     where the console hands it over (:func:`bench_start`) and each next site is clicked from where the
     last one's retraction left it, as a console user does."""
-    if protocol not in PROTOCOLS:
-        raise ValueError(f"unknown protocol {protocol!r}; expected one of {', '.join(PROTOCOLS)}")
+    _check_protocol(protocol)
     world = eye_world(scenario, eye)
     if mode != "autonomous":
         return _run_operator_eye(world, scenario, eye, per_eye, mode, progress)
@@ -448,8 +452,7 @@ def run_campaign(scenario: Scenario, eyes: int, per_eye: int, mpc: str, jobs: in
     ``int8``: the tip network quantised; ``network_stops``: the puncture network's fire ends insertions;
     ``device``: where the networks run (:func:`rvc.perception.device.resolve_device`); ``protocol``: how
     each trial starts (:func:`run_eye`)."""
-    if protocol not in PROTOCOLS:
-        raise ValueError(f"unknown protocol {protocol!r}; expected one of {', '.join(PROTOCOLS)}")
+    _check_protocol(protocol)
     n = eyes * per_eye
     mpc_from = {"paper": n // 2, "all": 0, "none": n}[mpc]
     wall0 = time.perf_counter()
