@@ -37,8 +37,9 @@ class Clock(Protocol):
 class TipDetector(Protocol):
     """Needle-tip detection (paper: needle tip detection)."""
 
-    def detect(self, frame: Frame) -> TipEstimate:
-        """Tip pixel and confidence in ``frame``."""
+    def detect(self, frame: Frame, exclude=()) -> TipEstimate:
+        """Tip pixel and confidence in ``frame``; ``exclude``: image discs (u, v, radius) known not to
+        hold the tip (static look-alikes the procedure found, :mod:`rvc.perception.decoy_watch`)."""
 
     def reset(self) -> None:
         """Forget the tracked tip (re-acquire on the whole frame next)."""

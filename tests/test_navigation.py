@@ -481,3 +481,13 @@ def test_the_insertion_withdraws_the_needle_when_the_eye_moves_under_it():
     assert s.phase is Phase.INSERT
     s, c = nav.step(s, obs(0.8, focus_change=0.3, eye_moved=True, puncture=True, motion_done=False), P)
     assert s.phase is Phase.RETRACT and "during the insertion" in s.message and c.motion == "move"
+
+
+def test_a_look_alike_found_near_the_goal_aborts_asking_for_another_goal():
+    s = started(goal=(320.0, 240.0))
+    s, c = nav.step(s, obs(0.1, px=(330.0, 240.0), decoy_px=(331.0, 250.0)), P)  # 14.9 px from the goal
+    assert s.phase is Phase.ABORTED and c.motion == "stop"
+    assert "15 px from the goal" in s.message and "click a goal farther" in s.message
+    far = started(goal=(320.0, 240.0))
+    far, _ = nav.step(far, obs(0.1, px=(330.0, 240.0), decoy_px=(340.0, 240.0)), P)  # 20 px: left out, go on
+    assert far.phase is Phase.ALIGN

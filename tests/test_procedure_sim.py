@@ -55,7 +55,7 @@ def test_an_advisory_puncture_detector_is_shown_but_the_insertion_ends_on_the_ot
 
 
 class _BrokenTip:
-    def detect(self, frame):
+    def detect(self, frame, exclude=()):
         raise ValueError("weights gave NaN")
 
     def reset(self):

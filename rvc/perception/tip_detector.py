@@ -55,32 +55,35 @@ class TipDetector:
         self.last = None
 
     @torch.inference_mode()
-    def _run(self, image: np.ndarray, x0: int, y0: int) -> tuple[float, float, float]:
-        d = decode(self.net(image_tensor(image, self.device)))[0]
+    def _run(self, image: np.ndarray, x0: int, y0: int, exclude=()) -> tuple[float, float, float]:
+        local = [(u - x0, v - y0, r) for u, v, r in exclude]
+        d = decode(self.net(image_tensor(image, self.device)), exclude=local)[0]
         return d.u + x0, d.v + y0, d.confidence
 
-    def acquire(self, frame: Frame) -> TipEstimate:
+    def acquire(self, frame: Frame, exclude=()) -> TipEstimate:
         """Search the whole frame."""
-        u, v, c = self._run(frame.image, 0, 0)
+        u, v, c = self._run(frame.image, 0, 0, exclude)
         self.last = TipEstimate(u, v, c, frame.t)
         return self.last
 
-    def track(self, frame: Frame, around: tuple[float, float]) -> TipEstimate:
+    def track(self, frame: Frame, around: tuple[float, float], exclude=()) -> TipEstimate:
         """Search a crop centred on ``around``."""
         h, w = frame.image.shape[:2]
         r = self.roi_px
         x0 = int(np.clip(round(around[0] - r / 2), 0, w - r))
         y0 = int(np.clip(round(around[1] - r / 2), 0, h - r))
-        u, v, c = self._run(frame.image[y0:y0 + r, x0:x0 + r], x0, y0)
+        u, v, c = self._run(frame.image[y0:y0 + r, x0:x0 + r], x0, y0, exclude)
         self.last = TipEstimate(u, v, c, frame.t)
         return self.last
 
-    def detect(self, frame: Frame) -> TipEstimate:
-        """Track near the last confident tip; re-acquire on the whole frame otherwise."""
+    def detect(self, frame: Frame, exclude=()) -> TipEstimate:
+        """Track near the last confident tip; re-acquire on the whole frame otherwise.  ``exclude``:
+        image discs (u, v, radius) where the tip is not (static look-alikes,
+        :mod:`rvc.perception.decoy_watch`)."""
         if frame.image.shape != (480, 640, 3) or frame.image.dtype != np.uint8:
             raise ValueError(f"expected a 480x640x3 uint8 frame, got {frame.image.shape} {frame.image.dtype}")
         if self.last is not None and self.last.confidence >= self.reacquire_below:
-            est = self.track(frame, (self.last.u, self.last.v))
+            est = self.track(frame, (self.last.u, self.last.v), exclude)
             if est.confidence >= self.reacquire_below:
                 return est
-        return self.acquire(frame)
+        return self.acquire(frame, exclude)

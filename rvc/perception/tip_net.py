@@ -144,10 +144,21 @@ class TipDecode:
     confidence: float  # product of the marginal probability mass within 2 px of the peak
 
 
-def decode(logits: torch.Tensor, window: int = 3) -> list[TipDecode]:
+def decode(logits: torch.Tensor, window: int = 3, exclude=()) -> list[TipDecode]:
     """Tip pixel per image: peak of each marginal refined by a local soft-argmax (on the CPU: the
-    marginals of a map on a GPU are brought over, H + W values per image)."""
-    lu, lv = (m.cpu() for m in marginal_logits(logits.detach()))
+    marginals of a map on a GPU are brought over, H + W values per image).  ``exclude``: discs
+    (u, v, radius) in the map's pixels left out of every map before the marginals (the static
+    look-alikes of :mod:`rvc.perception.decoy_watch`)."""
+    logits = logits.detach()
+    if exclude:
+        h, w = logits.shape[-2:]
+        vv, uu = torch.meshgrid(torch.arange(h, device=logits.device), torch.arange(w, device=logits.device),
+                                indexing="ij")
+        out_of = torch.zeros((h, w), dtype=torch.bool, device=logits.device)
+        for u, v, r in exclude:
+            out_of |= (uu - u) ** 2 + (vv - v) ** 2 <= r * r
+        logits = logits.masked_fill(out_of, torch.finfo(logits.dtype).min)
+    lu, lv = (m.cpu() for m in marginal_logits(logits))
     out = []
     for a, b in zip(F.softmax(lu, 1), F.softmax(lv, 1)):
         (u, cu), (v, cv) = _peak(a, window), _peak(b, window)

@@ -30,6 +30,7 @@ import numpy as np
 from rvc.control.rcm_trajectory import RcmTrajectoryOptimizer, Trajectory, rcm_error_m, rcm_goal_rotation
 from rvc.control.tracker import TrajectoryTracker
 from rvc.interfaces import ContactDetector, Microscope, PunctureDetector, Robot, TipDetector
+from rvc.perception.decoy_watch import StaticDecoyWatch
 from rvc.perception.focus_watch import FocusWatch
 from rvc.perception.tip_cover import tip_cover
 from rvc.perception.retina_motion import RetinaMotion, image_jump_px
@@ -68,6 +69,7 @@ class ProcedureLoop:
         self.params = params or nav.ProcedureParams()
         self.slide_detector = UnexplainedTipMotion(self.params.contact_slide_px, window_m=CONTACT_WINDOW_M)
         self.retreat_detector = TipRetreat(self.params.puncture_retreat_px)
+        self.decoy_watch = StaticDecoyWatch()
         self.focus_watch = FocusWatch()  # the needle in the tissue: against the insertion's first frames
         self.approach_watch = FocusWatch()  # approaching it (lowering to contact): against the lowering's first frames
         self.kin = kin or SherKinematics()
@@ -302,7 +304,7 @@ class ProcedureLoop:
         if idle and self._idle_tip is not None and frame.t - self._idle_tip.t < self.idle_detect_period_s:
             tip = self._idle_tip
         else:
-            tip = self.tip_detector.detect(frame)
+            tip = self.tip_detector.detect(frame, self.decoy_watch.excluded(self._retina_M))
             self._idle_tip = tip if idle else None
         around = (self._last_tip.u, self._last_tip.v) if self._last_tip is not None else (tip.u, tip.v)
         self._cover = tip_cover(frame.image, around)
@@ -329,6 +331,7 @@ class ProcedureLoop:
             self.approach_watch.reset()
         q_frame = self._q_at(frame.t)
         pose_frame = self.kin.tip_pose(q_frame)
+        decoy = self._watch_decoys(tip, pose_frame.translation, frame.t)
         self._slide = self.slide_detector.update(tip, pose_frame.translation, self.state.servo.J,
                                                  self.state.lower_start_z - pose_frame.translation[2]) if (
             self.state.contact_armed and phase is nav.Phase.LOWER) else None
@@ -348,7 +351,7 @@ class ProcedureLoop:
             retreat_puncture=bool(self._retreat is not None and self._retreat.fired),
             motion_done=self._motion_done(), request=request, goal_shift_px=self._goal_shift,
             focus_change=None if self._focus is None else self._focus.change,
-            eye_moved=bool(self._focus is not None and self._focus.fired))
+            eye_moved=bool(self._focus is not None and self._focus.fired), decoy_px=decoy)
         self.state, cmd = nav.step(self.state, obs, p)
         self._solve_ms = None
         try:
@@ -362,6 +365,19 @@ class ProcedureLoop:
         self.records.append(record)
         return record
 
+    def _watch_decoys(self, tip: TipEstimate, tip_xyz, t: float) -> tuple[float, float] | None:
+        """The first alignment, once the Jacobian is learnt (not the probe's prior): a tip estimate
+        that stays put while the robot moves the needle is a retinal look-alike, masked from then on.
+        Returns the one found on this frame (image px), if any."""
+        st = self.state
+        if st.phase is not nav.Phase.ALIGN or st.contact_armed or st.lifting or st.servo.updates < 2 or self._cover:
+            self.decoy_watch.pause()
+        elif self.decoy_watch.update(tip, tip_xyz, st.servo.J, self._retina_M):
+            u, v, _ = self.decoy_watch.excluded(self._retina_M)[-1]
+            self.events.append((t, "decoy", f"a static look-alike of the tip at ({u:.0f}, {v:.0f}) px: left out"))
+            return u, v
+        return None
+
     def _track_retina(self, frame, request: str | None, tip_px) -> None:
         """Goal re-registration: where the retina's image motion since the frame at Start has
         carried the clicked goal, as a shift of it (a transform few features agree with keeps
@@ -374,6 +390,7 @@ class ProcedureLoop:
         self._image_jump = None
         if request == "start" and phase is nav.Phase.READY:
             self._retina, self._goal_shift, self._retina_M = RetinaMotion(frame.image), (0.0, 0.0), None
+            self.decoy_watch.reset()
         elif phase in (nav.Phase.IDLE, nav.Phase.READY):
             self._retina, self._goal_shift, self._retina_M = None, (0.0, 0.0), None
         elif self._retina is not None and self.state.goal_px is not None:

@@ -95,6 +95,11 @@ class ProcedureParams:
     # no servo waypoint this far in XY from where the procedure started: a goal in view is never that far (the
     # paper's view is 4.7 x 3.5 mm); a wrong Jacobian or a false tip would otherwise walk the needle away
     max_align_travel_m: float = 6e-3
+    # a static look-alike of the tip found this near the goal ends the procedure, asking for another goal: the
+    # tip there is not told apart from it.  In the paper campaign's trial 3 (eye 0) the look-alike, the end of
+    # the target vein under the needle's shaft 10 px from the goal, was left out of the map and the estimate
+    # sat on its flanks 6-9 px either side for the 25 s the first alignment has (throwaway replay)
+    decoy_goal_px: float = 15.0
     min_servo_gain: float = 0.25  # overshoots halve the servo step down to this share
     settle_frames: int = 5  # frames whose median tip pixel judges the alignment (robust to outliers)
     contact_settle_s: float = 0.1  # pause between contact and insertion
@@ -170,6 +175,7 @@ class Observation:
     goal_shift_px: tuple[float, float] = (0.0, 0.0)  # image motion of the retina since Start (the goal moves with it)
     focus_change: float | None = None  # the focus watch: the retina's sharpness change since the insertion began
     eye_moved: bool = False  # the focus watch fired: the eye moves under the needle (focus_watch.py)
+    decoy_px: tuple[float, float] | None = None  # a static look-alike of the tip found on this frame (decoy_watch.py)
 
 
 @dataclass(frozen=True)
@@ -350,6 +356,12 @@ def _contact_found(state: NavState, obs: Observation, cue: str) -> tuple[NavStat
 def _align(state: NavState, obs: Observation, params: ProcedureParams):
     if state.contact_armed and obs.eye_moved:  # a re-alignment during the lowering
         return _withdraw(state, obs, params, "lowering")
+    if obs.decoy_px is not None:
+        off = float(np.linalg.norm(np.asarray(obs.decoy_px) - current_goal(state, obs)))
+        if off <= params.decoy_goal_px:
+            return abort(state, obs.t, f"the tip network takes a retinal feature {off:.0f} px from the goal, at "
+                                       f"({obs.decoy_px[0]:.0f}, {obs.decoy_px[1]:.0f}) px, for the tip: the tip is not "
+                                       "told apart from it there; click a goal farther from it")
     if not state.contact_armed and obs.t - state.started_t > params.align_limit_s:
         return abort(state, obs.t, f"could not align the tip with the goal within {params.align_limit_s:.0f} s "
                                    "(the tip may be held by tissue)")

@@ -1,0 +1,136 @@
+"""Static look-alikes of the tip: the watch, the decoder's exclusion, and a procedure that meets one."""
+
+import numpy as np
+import pytest
+import torch
+
+from rvc.config import load_scenario
+from rvc.perception.decoy_watch import StaticDecoyWatch
+from rvc.perception.tip_net import decode
+from rvc.sim.oracles import OracleContactDetector, OraclePunctureDetector, OracleTipDetector
+from rvc.trials.campaign import run_eye
+from rvc.types import TipEstimate
+
+J = 136.33e3 * np.array([[0.0, -1.0], [1.0, 0.0]])  # px per m: the image rotated 90 degrees from the robot
+
+
+def _feed(watch, estimates, robot_xy, dt=1 / 30, conf=0.8, M=None):
+    fired = []
+    for k, (px, xy) in enumerate(zip(estimates, robot_xy)):
+        fired.append(watch.update(TipEstimate(px[0], px[1], conf, k * dt), [xy[0], xy[1], 0.0], J, M))
+    return fired
+
+
+def _moves(n, total_px):
+    """Robot XY moving the tip ``total_px`` along the image's u axis over ``n`` frames (through ``J``)."""
+    step = np.linalg.solve(J, [total_px / (n - 1), 0.0])
+    return [k * step for k in range(n)]
+
+
+def test_an_estimate_that_stays_put_while_the_robot_moves_the_tip_is_a_decoy():
+    w = StaticDecoyWatch()
+    xy = _moves(40, 19.0)  # 1.3 s of frames
+    fired = _feed(w, [(300.0 + 0.1 * (k % 3), 200.0) for k in range(40)], xy)
+    assert any(fired) and len(w.decoys) == 1
+    (u, v, r), = w.excluded(None)
+    assert (u, v) == pytest.approx((300.1, 200.0), abs=0.2) and r == w.radius_px
+
+
+def test_an_estimate_that_follows_the_robot_is_no_decoy():
+    w = StaticDecoyWatch()
+    xy = _moves(40, 39.0)
+    assert not any(_feed(w, [(300.0 + k * 1.0 + 0.5 * (k % 2), 200.0) for k in range(40)], xy))
+    # nor is a still estimate while the robot has moved the tip less than min_explained_px
+    w2 = StaticDecoyWatch()
+    assert not any(_feed(w2, [(300.0, 200.0)] * 40, _moves(40, 9.0)))
+    # nor one the robot moved enough in less than min_window_s (a lag of the image behind the encoders)
+    w4 = StaticDecoyWatch()
+    assert not any(_feed(w4, [(300.0, 200.0)] * 20, _moves(20, 30.0)))
+    # nor frames below the confidence floor
+    w3 = StaticDecoyWatch()
+    assert not any(_feed(w3, [(300.0, 200.0)] * 40, _moves(40, 19.0), conf=0.05))
+
+
+def test_decoys_move_with_the_retina_and_reset_with_a_procedure():
+    w = StaticDecoyWatch()
+    M = np.array([[1.0, 0.0, 4.0], [0.0, 1.0, -2.0]])  # the retina moved 4 px right, 2 up since Start
+    _feed(w, [(304.0, 198.0)] * 40, _moves(40, 19.0), M=M)
+    assert w.decoys and np.allclose(w.decoys[0], [300.0, 200.0])  # kept in Start coordinates
+    M2 = np.array([[1.0, 0.0, -6.0], [0.0, 1.0, 3.0]])
+    (u, v, _), = w.excluded(M2)
+    assert (u, v) == pytest.approx((294.0, 203.0))
+    w.reset()
+    assert w.excluded(None) == []
+    with pytest.raises(ValueError, match="max_ratio"):
+        StaticDecoyWatch(max_ratio=1.5)
+
+
+def test_decode_leaves_the_excluded_discs_out_of_the_map():
+    logits = torch.full((1, 64, 64), -10.0)
+    logits[0, 20, 10] = 8.0  # the look-alike, stronger
+    logits[0, 40, 50] = 6.0  # the tip
+    (d,) = decode(logits)
+    assert (d.u, d.v) == pytest.approx((10, 20), abs=0.1)
+    (e,) = decode(logits, exclude=[(10.0, 20.0, 4.0)])
+    assert (e.u, e.v) == pytest.approx((50, 40), abs=0.1)
+    assert e.confidence > d.confidence * 0.5  # the mass left is the tip's
+
+
+class _LookAlike(OracleTipDetector):
+    """The truth, except that once the Jacobian is learnt a fixed image point ``offset_px`` from the
+    goal, toward where the tip then is, takes the estimate once the tip comes within 30 px of it and
+    holds it until the tip is 120 px away (a vessel end the network prefers, sticky as the tracker's
+    crop follows it), unless the caller excludes it."""
+
+    def __init__(self, world, offset_px):
+        super().__init__(world, noise_px=0.3, seed=world.scenario.seed)
+        self.decoy, self.offset_px, self.held = None, offset_px, False
+
+    def watch(self, lp) -> None:
+        st = lp.state
+        if self.decoy is None and st.goal_px is not None and st.servo.updates >= 2 and lp.records:
+            goal, tip = np.array(st.goal_px), np.array(lp.records[-1]["tip_px"])
+            self.decoy = goal + self.offset_px * (tip - goal) / np.linalg.norm(tip - goal)
+
+    def detect(self, frame, exclude=()):
+        est = super().detect(frame)
+        if self.decoy is None or any(np.hypot(self.decoy[0] - u, self.decoy[1] - v) <= r for u, v, r in exclude):
+            return est
+        off = np.hypot(*(np.array([est.u, est.v]) - self.decoy))
+        self.held = off <= (120.0 if self.held else 30.0)
+        return TipEstimate(float(self.decoy[0]), float(self.decoy[1]), 0.6, frame.t) if self.held else est
+
+
+def _trial_with_a_look_alike(offset_px=25.0):
+    made = []
+
+    def detectors(world):
+        made.append(_LookAlike(world, offset_px))
+        return made[-1], OracleContactDetector(world), OraclePunctureDetector(world)
+
+    (t,) = run_eye(load_scenario(), eye=0, per_eye=1, mpc_from=0, detectors=detectors,
+                   on_frame=lambda world, lp: made[-1].watch(lp))
+    assert made[-1].decoy is not None  # the look-alike was there
+    return t
+
+
+@pytest.mark.slow
+def test_a_procedure_that_meets_a_static_look_alike_leaves_it_out_and_reaches_the_hold():
+    t = _trial_with_a_look_alike()
+    events = [e for _, e, _ in t["events"]]
+    assert "decoy" in events and events.index("decoy") < events.index("aligned")
+    assert t["outcome"] == "hold" and t["in_lumen"], t["message"]
+
+
+@pytest.mark.slow
+def test_without_the_watch_the_same_look_alike_holds_the_alignment(monkeypatch):
+    monkeypatch.setattr(StaticDecoyWatch, "update", lambda self, *a: False)
+    t = _trial_with_a_look_alike()
+    assert t["outcome"] == "aborted" and "could not align" in t["message"], t["message"]
+
+
+@pytest.mark.slow
+def test_a_look_alike_beside_the_goal_ends_the_procedure_asking_for_another_goal():
+    t = _trial_with_a_look_alike(offset_px=10.0)
+    assert t["outcome"] == "aborted" and "click a goal farther" in t["message"], t["message"]
+    assert t["duration_s"] < 15.0  # said at once, not after the first alignment's 25 s
