@@ -1,4 +1,5 @@
-"""Overlays drawn on the microscope frame with OpenCV (goal, tip, NCC ROI, state, planned path)."""
+"""Overlays drawn on the microscope frame with OpenCV (goal, tip, NCC ROI, static look-alikes left
+out of the tip search, state, planned path)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ TIP = (0, 255, 0)
 TIP_WEAK = (255, 80, 80)
 ROI = (255, 200, 0)
 PATH = (255, 0, 255)
+DECOY = (255, 60, 0)
 TEXT = (255, 255, 255)
 
 
@@ -44,6 +46,9 @@ def draw_overlay(image: np.ndarray, record: dict | None, plan_p: np.ndarray | No
         if record.get("ncc_roi") is not None:
             x0, y0, x1, y1 = (int(c) for c in record["ncc_roi"])
             cv2.rectangle(out, (x0, y0), (x1, y1), ROI, 1)
+        for u, v, r in record.get("decoys_px") or ():  # left out of the tip search (decoy_watch)
+            cv2.circle(out, _pt((u, v)), max(int(round(r)), 2), DECOY, 1, cv2.LINE_AA)
+            cv2.drawMarker(out, _pt((u, v)), DECOY, cv2.MARKER_TILTED_CROSS, 2 * max(int(round(r)), 2), 1)
         if record.get("goal_px") is not None:
             cv2.drawMarker(out, _pt(record["goal_px"]), GOAL, cv2.MARKER_CROSS, 22, 2)
         conf = record.get("tip_confidence")

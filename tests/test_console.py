@@ -127,6 +127,8 @@ def test_overlay_draws_on_a_copy():
     assert out.shape == image.shape and out.any() and not image.any()
     assert tuple(out[250, 400]) == (0, 255, 255)  # the goal cross
     assert path_pixels({"tip_px": None, "tip_m": None}, plan) is None
+    marked = draw_overlay(image, {**record, "decoys_px": [[100.0, 100.0, 5.0]]}, plan, 0.3, "ALIGN")
+    assert tuple(marked[100, 100]) == (255, 60, 0) and not out[95:106, 95:106].any()  # a look-alike left out
 
 
 def test_empty_passcode_is_refused(capsys):

@@ -455,6 +455,7 @@ class ProcedureLoop:
             "tip_retreat_px": None if self._retreat is None else self._retreat.retreat_px,
             "focus_change": None if self._focus is None else self._focus.change,
             "image_jump_px": self._image_jump,
+            "decoys_px": [list(d) for d in self.decoy_watch.excluded(self._retina_M)],  # left out of the tip search
             "q": js.q.tolist(),
             "tip_m": pose.translation.tolist(),
             "rcm_error_um": None if rcm is None else rcm * 1e6,
