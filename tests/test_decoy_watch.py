@@ -134,3 +134,11 @@ def test_a_look_alike_beside_the_goal_ends_the_procedure_asking_for_another_goal
     t = _trial_with_a_look_alike(offset_px=10.0)
     assert t["outcome"] == "aborted" and "click a goal farther" in t["message"], t["message"]
     assert t["duration_s"] < 15.0  # said at once, not after the first alignment's 25 s
+
+
+def test_a_jacobian_far_from_a_scaled_rotation_is_not_trusted_to_explain_motion():
+    w = StaticDecoyWatch()
+    skewed = J @ np.diag([1.8, 1.0])  # learnt 1.8 x too large along one robot axis
+    fired = [w.update(TipEstimate(300.0, 200.0, 0.8, k / 30), [*_moves(40, 19.0)[k], 0.0], skewed, None)
+             for k in range(40)]
+    assert not any(fired)

@@ -11,6 +11,11 @@ above the tissue then, so nothing can hold the tip): when, over the last ``min_w
 tracker still jumps to the true tip now and then), that place is a decoy, and the detector masks a disc of
 ``radius_px`` around it from then on (``exclude`` of the tip detector).  Decoys are kept in the
 coordinates of the retina at Start and carried with the retina's measured motion, like the goal.
+The watch trusts the Jacobian only when it is nearly conformal (singular values within
+``max_anisotropy`` of each other: the top-down microscope's image of the robot's XY is a scaled
+rotation, foreshortened by a few degrees of tilt at most): in a console-protocol run a Jacobian
+carried over from the last site, 1.8 x too large along one axis, "explained" 12 px of motion of a
+tip that had moved 7, and the true tip beside the goal was taken for a look-alike.
 """
 
 from __future__ import annotations
@@ -25,15 +30,16 @@ from rvc.types import TipEstimate
 class StaticDecoyWatch:
     def __init__(self, min_explained_px: float = 12.0, max_ratio: float = 0.25, spread_px: float = 3.0,
                  still_share: float = 0.7, ends: int = 5, radius_px: float = 5.0, window_s: float = 3.0,
-                 min_window_s: float = 1.0,
+                 min_window_s: float = 1.0, max_anisotropy: float = 1.3,
                  min_confidence: float = 0.1, max_decoys: int = 8):
         if not (min_explained_px > 0 and 0 < max_ratio < 1 and spread_px > 0 and 0 < still_share <= 1 and ends >= 1
-                and radius_px > 0 and 0 < min_window_s < window_s and 0 <= min_confidence < 1 and max_decoys >= 1):
+                and radius_px > 0 and 0 < min_window_s < window_s and max_anisotropy >= 1 and 0 <= min_confidence < 1 and max_decoys >= 1):
             raise ValueError(f"bad decoy-watch parameters: min_explained_px={min_explained_px}, max_ratio={max_ratio}, "
                              f"spread_px={spread_px}, still_share={still_share}, ends={ends}, radius_px={radius_px}, "
-                             f"window_s={window_s}, min_window_s={min_window_s}, min_confidence={min_confidence}, max_decoys={max_decoys}")
+                             f"window_s={window_s}, min_window_s={min_window_s}, max_anisotropy={max_anisotropy}, min_confidence={min_confidence}, max_decoys={max_decoys}")
         self.min_explained_px, self.max_ratio, self.spread_px = min_explained_px, max_ratio, spread_px
         self.still_share, self.ends, self.min_window_s = still_share, ends, min_window_s
+        self.max_anisotropy = max_anisotropy
         self.radius_px, self.window_s, self.min_confidence, self.max_decoys = radius_px, window_s, min_confidence, max_decoys
         self._frames: deque = deque()  # (t, estimate px, robot xy) of confident frames
         self.decoys: list[np.ndarray] = []  # in the Start frame's retina coordinates
@@ -62,6 +68,9 @@ class StaticDecoyWatch:
         while self._frames and self._frames[0][0] < tip.t - self.window_s:
             self._frames.popleft()
         J = np.asarray(J, float)
+        sv = np.linalg.svd(J, compute_uv=False)
+        if sv[0] > self.max_anisotropy * sv[1]:  # a Jacobian not yet learnt: its explained motion is not to be trusted
+            return False
         frames = list(self._frames)
         k = self.ends
         px_last, xy_last = np.median([f[1] for f in frames[-k:]], axis=0), np.median([f[2] for f in frames[-k:]], axis=0)
