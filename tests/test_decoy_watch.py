@@ -79,7 +79,7 @@ def test_decode_leaves_the_excluded_discs_out_of_the_map():
 class _LookAlike(OracleTipDetector):
     """The truth, except that once the Jacobian is learnt a fixed image point ``offset_px`` from the
     goal, toward where the tip then is, takes the estimate once the tip comes within 30 px of it and
-    holds it until the tip is 120 px away (a vessel end the network prefers, sticky as the tracker's
+    holds it until the tip is 60 px away (a vessel end the network prefers, sticky as the tracker's
     crop follows it), unless the caller excludes it."""
 
     def __init__(self, world, offset_px):
@@ -97,7 +97,7 @@ class _LookAlike(OracleTipDetector):
         if self.decoy is None or any(np.hypot(self.decoy[0] - u, self.decoy[1] - v) <= r for u, v, r in exclude):
             return est
         off = np.hypot(*(np.array([est.u, est.v]) - self.decoy))
-        self.held = off <= (120.0 if self.held else 30.0)
+        self.held = off <= (60.0 if self.held else 30.0)
         return TipEstimate(float(self.decoy[0]), float(self.decoy[1]), 0.6, frame.t) if self.held else est
 
 
@@ -108,7 +108,7 @@ def _trial_with_a_look_alike(offset_px=25.0):
         made.append(_LookAlike(world, offset_px))
         return made[-1], OracleContactDetector(world), OraclePunctureDetector(world)
 
-    (t,) = run_eye(load_scenario(), eye=0, per_eye=1, mpc_from=0, detectors=detectors,
+    (t,) = run_eye(load_scenario(), eye=0, per_eye=1, mpc_from=1, detectors=detectors,  # no MPC: the paper's first half
                    on_frame=lambda world, lp: made[-1].watch(lp))
     assert made[-1].decoy is not None  # the look-alike was there
     return t
