@@ -438,6 +438,30 @@ def test_a_probe_whose_tip_does_not_move_stops_saying_the_detector_is_not_on_the
     assert s.servo.updates == 0
 
 
+def test_a_probe_cut_short_by_a_stop_starts_over_at_the_next_start():
+    """E-stopped during the probe's X move and reset, the next Start probed from the first
+    procedure's stale points: the tip had not moved between them, and the procedure stopped on
+    "did not follow the probe moves (0 and 1 px" (rvc bench's E-stop part, session 22)."""
+    J_true = np.diag([150e3, -150e3])
+    s, cmds = _probe_run(lambda xyz: tuple(np.array([320.0, 240.0]) + J_true @ xyz[:2]), n=2)
+    assert len(s.probe) == 1 and cmds[-1].motion == "move"
+    s, _ = nav.step(s, obs(1.0, request="estop"), P)
+    s, _ = nav.step(s, obs(1.1, request="reset"), P)
+    s = nav.set_rcm(nav.set_goal(s, (400.0, 100.0)), [0.0, 0.0, 0.02])
+    s, _ = nav.step(s, obs(1.2, request="start"), P)
+    assert s.phase is Phase.ALIGN and s.probe == ()
+    xyz, t, moves = np.array([0.0, 0.0, 1e-3]), 1.2, []
+    for _ in range(12):
+        t += 0.1
+        s, c = nav.step(s, obs(t, px=tuple(np.array([320.0, 240.0]) + J_true @ xyz[:2]), xyz=tuple(xyz)), P)
+        if c.motion == "move":
+            moves.append(c.waypoint - xyz)
+            xyz = c.waypoint
+            if len(moves) == 2:
+                break
+    np.testing.assert_allclose(moves, [[P.probe_step_m, 0, 0], [0, P.probe_step_m, 0]], atol=1e-12)
+
+
 def test_a_probe_with_small_tip_motion_leaves_the_prior_to_broyden():
     """7 px per 300 um move: the needle (a low magnification), but too little motion for the
     finite differences; the alignment goes on from the prior."""

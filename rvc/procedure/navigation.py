@@ -303,7 +303,7 @@ def step(state: NavState, obs: Observation, params: ProcedureParams) -> tuple[Na
                        start_xy=(float(obs.tip_xyz[0]), float(obs.tip_xyz[1])),
                        rearm=False, insert_from=None,
                        servo=restart_reference(state.servo), recent_px=(), contact_armed=False,
-                       drift_z=None, lifting=False)
+                       drift_z=None, lifting=False, probe=())  # a probe cut short by a stop starts over
     if req == "retract":
         if state.phase not in (Phase.HOLD, Phase.ABORTED):
             return dataclasses.replace(state, message="retract is for after a hold or an abort"), Command()
