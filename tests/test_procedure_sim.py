@@ -114,7 +114,7 @@ def test_outside_a_procedure_the_tip_is_detected_at_the_idle_rate_and_on_every_f
     tip, contact, puncture = oracle_detectors(world)
     seen = []
     detect = tip.detect
-    tip.detect = lambda frame: (seen.append(frame.t), detect(frame))[1]
+    tip.detect = lambda frame, exclude=(): (seen.append(frame.t), detect(frame, exclude))[1]
     loop = ProcedureLoop(world.robot, world.camera, tip, contact, puncture, kin=world.kin, idle_detect_period_s=0.1)
     frames = []
     loop.run(world.step, world.clock.now, lambda lp: (frames.append(lp.records[-1]["t"]), False)[1], 1.0)
