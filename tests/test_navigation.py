@@ -277,6 +277,26 @@ def test_alignment_that_never_converges_aborts():
     assert s.phase is Phase.ABORTED and "could not align" in s.message and c.motion == "stop"
 
 
+def test_a_first_alignment_stalled_within_drift_px_lowers_after_align_stall_s():
+    """Unsure estimates 1.5 px off the goal: no lowering before align_stall_s, lowering after it
+    (the estimates sharpen nearer the retina); 3 px off (past drift_px) it keeps servoing."""
+    def settle(t0, px):  # the first decision on settled estimates
+        s = started()
+        for k in range(P.settle_frames):
+            s, c = nav.step(s, obs(t0 + 0.1 * k, px=px, conf=0.3), P)
+            if c.motion != "none":
+                return s, c
+        raise AssertionError("no decision")
+
+    s, c = settle(1.0, (321.5, 240.0))
+    assert s.phase is Phase.ALIGN and c.motion == "move" and c.waypoint[2] == pytest.approx(1e-3)
+    s, c = settle(P.align_stall_s + 0.1, (323.0, 240.0))
+    assert s.phase is Phase.ALIGN and c.waypoint[2] == pytest.approx(1e-3)  # past drift_px: servo on
+    s, c = settle(P.align_stall_s + 0.1, (321.5, 240.0))
+    assert s.phase is Phase.LOWER and s.event == "aligned" and c.start_contact
+    assert c.waypoint[2] == pytest.approx(1e-3 - P.eta_m)
+
+
 def test_realignment_during_lowering_that_never_converges_aborts():
     s, _ = lowering()
     s, _ = run(s, [obs(0.8 + 0.1 * k, px=(323.0, 240.0), xyz=(0, 0, 0.96e-3)) for k in range(3)])

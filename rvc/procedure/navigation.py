@@ -127,6 +127,12 @@ class ProcedureParams:
     # 26 s had dragged the tip over the retina in contact for 25 s (the retina rose toward the goal) and
     # the insertion that followed cut into the retina, 87 um from the goal
     align_limit_s: float = 25.0
+    # ... but after align_stall_s a settled error within drift_px (the lowering's own tolerance) lowers
+    # anyway: the estimates sharpen as the tip nears the focus on the retina (the tip network: 1.3 px median
+    # 0-150 um over the tissue, 2.7 px 150-600 um up, models/tip_net.md), and the lowering re-aligns past
+    # drift_px.  In the paper campaign at cbc717d eye 2's first site held the tip 1-3 px from the goal for 17 s,
+    # 0.1-0.5 confident, 1.5-2 px biased, until the limit stopped it
+    align_stall_s: float = 10.0
     # a re-alignment during the lowering has not converged within this -> abort: in the session-4 and -5
     # campaigns re-alignments took 1.5 s (median), 6.6 s (p90); the longer ones servoed XY with the tip held
     # by tissue and ended in artery cuts, double punctures and 150 s timeouts
@@ -400,7 +406,9 @@ def _align(state: NavState, obs: Observation, params: ProcedureParams):
     state, median = _settled_px(state, obs, px, params)
     if median is None:
         return state, Command()
-    if np.linalg.norm(goal - median) <= params.alpha_px:
+    err = float(np.linalg.norm(goal - median))
+    if err <= params.alpha_px or (not state.contact_armed and obs.t - state.started_t > params.align_stall_s
+                                  and err <= params.drift_px):
         start_contact = not state.contact_armed or state.rearm
         z0 = state.lower_start_z if state.lower_start_z is not None else float(obs.tip_xyz[2])
         state = _enter(state, Phase.LOWER, obs.t, "aligned" if start_contact else "realigned",
