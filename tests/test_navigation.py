@@ -408,21 +408,28 @@ def test_the_hold_withdraws_the_needle_when_the_eye_moves_under_it():
     assert s.phase is Phase.IDLE and "eye moved" in s.message  # the reason stays on screen
 
 
-def test_with_no_jacobian_learnt_the_first_alignment_probes_x_and_y_then_servos_on_the_result():
-    """The simulated microscope's image v runs along robot -Y: from the identity prior the first
-    servo step would move the tip away from the goal in v."""
-    J_true = np.diag([150e3, -150e3])
-    s = nav.set_rcm(nav.set_goal(NavState(), (400.0, 100.0)), [0.0, 0.0, 0.02])
-    s, _ = nav.step(s, obs(0.0, request="start"), P)
-    xyz, t, moves = np.array([0.0, 0.0, 1e-3]), 0.0, []
+def _first_moves(s, J_true, t, count):
+    """Step a started procedure with the tip seen through ``J_true`` from (320, 240) px at robot XY 0
+    until it has made ``count`` moves (at most 12 frames); the state, the moves, and the robot's xyz."""
+    xyz, moves = np.array([0.0, 0.0, 1e-3]), []
     for _ in range(12):
         t += 0.1
         s, c = nav.step(s, obs(t, px=tuple(np.array([320.0, 240.0]) + J_true @ xyz[:2]), xyz=tuple(xyz)), P)
         if c.motion == "move":
             moves.append(c.waypoint - xyz)
             xyz = c.waypoint
-            if len(moves) == 3:
+            if len(moves) == count:
                 break
+    return s, moves, xyz
+
+
+def test_with_no_jacobian_learnt_the_first_alignment_probes_x_and_y_then_servos_on_the_result():
+    """The simulated microscope's image v runs along robot -Y: from the identity prior the first
+    servo step would move the tip away from the goal in v."""
+    J_true = np.diag([150e3, -150e3])
+    s = nav.set_rcm(nav.set_goal(NavState(), (400.0, 100.0)), [0.0, 0.0, 0.02])
+    s, _ = nav.step(s, obs(0.0, request="start"), P)
+    s, moves, xyz = _first_moves(s, J_true, 0.0, 3)
     np.testing.assert_allclose(moves[0], [P.probe_step_m, 0, 0], atol=1e-12)
     np.testing.assert_allclose(moves[1], [0, P.probe_step_m, 0], atol=1e-12)
     np.testing.assert_allclose(s.servo.J, J_true, rtol=1e-6)
@@ -470,15 +477,7 @@ def test_a_probe_cut_short_by_a_stop_starts_over_at_the_next_start():
     s = nav.set_rcm(nav.set_goal(s, (400.0, 100.0)), [0.0, 0.0, 0.02])
     s, _ = nav.step(s, obs(1.2, request="start"), P)
     assert s.phase is Phase.ALIGN and s.probe == ()
-    xyz, t, moves = np.array([0.0, 0.0, 1e-3]), 1.2, []
-    for _ in range(12):
-        t += 0.1
-        s, c = nav.step(s, obs(t, px=tuple(np.array([320.0, 240.0]) + J_true @ xyz[:2]), xyz=tuple(xyz)), P)
-        if c.motion == "move":
-            moves.append(c.waypoint - xyz)
-            xyz = c.waypoint
-            if len(moves) == 2:
-                break
+    s, moves, _ = _first_moves(s, J_true, 1.2, 2)
     np.testing.assert_allclose(moves, [[P.probe_step_m, 0, 0], [0, P.probe_step_m, 0]], atol=1e-12)
 
 

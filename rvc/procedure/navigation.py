@@ -130,7 +130,7 @@ class ProcedureParams:
     # ... but after align_stall_s a settled error within drift_px (the lowering's own tolerance) lowers
     # anyway: the estimates sharpen as the tip nears the focus on the retina (the tip network: 1.3 px median
     # 0-150 um over the tissue, 2.7 px 150-600 um up, models/tip_net.md), and the lowering re-aligns past
-    # drift_px.  In the paper campaign at cbc717d eye 2's first site held the tip 1-3 px from the goal for 17 s,
+    # drift_px.  In the paper campaign at 1139242 eye 2's first site held the tip 1-3 px from the goal for 17 s,
     # 0.1-0.5 confident, 1.5-2 px biased, until the limit stopped it
     align_stall_s: float = 10.0
     # a re-alignment during the lowering has not converged within this -> abort: in the session-4 and -5
