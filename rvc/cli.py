@@ -292,14 +292,15 @@ def _train(args) -> int:
 CONTACT_CARD = Path("models/contact_ncc.json")
 
 
-def _contact_sequences(scenario, n: int, seeds: range, start: int):
-    from rvc.sim.sequences import contact_sequence
+def _contact_sequences(scenario, n: int, seeds: range, start: int, speed: float | None = None):
+    """``n`` contact sequences (lowered at ``speed`` m/s, default the sequences' own)."""
+    from rvc.sim.sequences import LOWER_SPEED, contact_sequence
 
     show = _progress("render contact sequences")
     out, k = [], start
     while len(out) < n:
         try:
-            out.append(contact_sequence(scenario, seeds[k]))
+            out.append(contact_sequence(scenario, seeds[k], speed=speed or LOWER_SPEED))
         except RuntimeError as e:  # an eye with no vein near the view is no example
             print(f"skipped: {e}")
         k += 1
@@ -336,7 +337,10 @@ def _eval_contact(args) -> dict:
     if not CONTACT_CARD.is_file():
         raise RuntimeError(f"{CONTACT_CARD} not found: run `rvc tune contact` first")
     card = json.loads(CONTACT_CARD.read_text())
-    seqs = _contact_sequences(load_scenario(args.scenario), args.n, HELDOUT_SEEDS, args.start)
+    if args.lower_speed is not None and not 0 < args.lower_speed <= 2:
+        raise ValueError(f"--lower-speed must be in (0, 2] mm/s, got {args.lower_speed}")
+    speed = args.lower_speed * 1e-3 if args.lower_speed is not None else ProcedureParams().lower_speed_m_s
+    seqs = _contact_sequences(load_scenario(args.scenario), args.n, HELDOUT_SEEDS, args.start, speed)
     curves = [drop_curve(s, card["template_px"], card["roi_px"]) for s in seqs]
     ncc = [first_detection(c, card["gamma"]) for c in curves]
     tip = TipDetector(reacquire_below=0.05, device=args.device)
@@ -344,13 +348,13 @@ def _eval_contact(args) -> dict:
     slide = [slide_detection(s, tip, slide_px) for s in seqs]
     either = [min((k for k in pair if k is not None), default=None) for pair in zip(ncc, slide)]
     result = {"kind": "contact", "roi_centre": "true tip pixel (the tip detector is scored by rvc eval tip)",
-              **score(curves, seqs, card["gamma"]),
+              "lowering_speed_mm_s": speed * 1e3, **score(curves, seqs, card["gamma"]),
               "tip_slide": {"threshold_px": slide_px, "tip": "shipped tip network", **score_detections(slide, seqs)},
               "either": score_detections(either, seqs)}
     for name, r in (("NCC", result), ("tip slide", result["tip_slide"]), ("either (the procedure)", result["either"])):
         o = r["overshoot_um"] or {"mean": float("nan"), "max": float("nan")}
         print(f"contact by {name}: {r['detected']}/{r['n']} detected, {r['early']} early, {r['missed']} missed; "
-              f"overshoot mean {o['mean']:.0f} um, max {o['max']:.0f} um (paper: 39 / 82)")
+              f"overshoot mean {o['mean']:.0f} um, max {o['max']:.0f} um at {speed * 1e3:.2f} mm/s (paper: 39 / 82)")
     return result
 
 
@@ -423,6 +427,8 @@ def _eval_puncture(args) -> dict:
 def _eval(args) -> int:
     if args.kind != "puncture" and (args.set or args.tracker_jitter is not None):
         raise ValueError(f"--set and --tracker-jitter score the puncture network, not the {args.kind} detector")
+    if args.kind != "contact" and args.lower_speed is not None:
+        raise ValueError(f"--lower-speed sets the contact sequences' lowering, not the {args.kind} data's")
     args.device = _device(args)
     if args.kind == "puncture":
         result = _eval_puncture(args)
@@ -667,6 +673,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "running along the needle, as in a procedure (see rvc dataset tip)")
     e.add_argument("--junction-share", type=float, default=0.0, help="tip: share of those near a vessel junction")
     e.add_argument("--set", default=None, help="puncture: score on this rendered held-out set (rvc dataset puncture --split heldout) instead of rendering fresh sequences")
+    e.add_argument("--lower-speed", type=float, default=None, metavar="MM_S",
+                   help="contact: lower at this speed (mm/s; default the procedure's lower_speed_m_s)")
     e.add_argument("--tracker-jitter", type=int, default=None, metavar="SEED",
                    help="puncture --set: crops re-centred off the tip as the tracker's estimate scatters (seeded)")
     e.add_argument("--int8", action="store_true", help="tip: the network quantised to int8 (rvc quantize)")

@@ -61,8 +61,10 @@ def test_compare_refuses_a_folder_that_is_no_campaign(tmp_path, capsys):
 
 @pytest.mark.parametrize("argv, says", [(["eval", "puncture", "--tracker-jitter", "0"], "give --set D too"),
                                         (["eval", "tip", "--set", "data/x"], "not the tip detector"),
-                                        (["eval", "contact", "--tracker-jitter", "1"], "not the contact detector")])
-def test_puncture_only_eval_options_are_refused_elsewhere(argv, says, tmp_path, capsys):
+                                        (["eval", "contact", "--tracker-jitter", "1"], "not the contact detector"),
+                                        (["eval", "tip", "--lower-speed", "0.1"], "not the tip data's"),
+                                        (["eval", "contact", "--lower-speed", "0"], "--lower-speed must be in (0, 2]")])
+def test_eval_options_of_one_kind_are_refused_elsewhere_or_out_of_range(argv, says, tmp_path, capsys):
     assert main([*argv, "--out", str(tmp_path / "e.json")]) == 2
     assert says in capsys.readouterr().err and not (tmp_path / "e.json").exists()
 
