@@ -138,6 +138,33 @@ def test_pressing_too_hard_breaks_the_tip():
     assert any("broke" in d for d in mech.state.damage)
 
 
+def test_harm_is_recorded_once_per_contact_and_again_at_the_next():
+    """A campaign's sites share one eye: the same harm at a later site must show in its trial's damage."""
+    eye, vessel, p, axis = _setup()
+    mech = NeedleTissue(eye, EyeConfig(), NeedleConfig(max_deflection_um=40.0))
+    z, t = _lower_to_contact(mech, eye, p, axis)
+    for k in range(3):  # held pressed: one contact, one record
+        mech.step(np.array([p[0], p[1], z - 80e-6]), axis, ZERO, t + 0.1 + k * 1e-3)
+    assert sum("broke" in d for d in mech.state.damage) == 1
+    mech.step(np.array([p[0], p[1], z + 100e-6]), axis, ZERO, t + 0.2)  # lifted off: the contact ends
+    assert mech.state.phase == FREE
+    z, t = _lower_to_contact(mech, eye, p, axis, t + 0.3)
+    mech.step(np.array([p[0], p[1], z - 80e-6]), axis, ZERO, t + 0.1)
+    assert sum("broke" in d for d in mech.state.damage) == 2
+
+
+def test_a_double_puncture_counts_after_the_needle_is_withdrawn():
+    from rvc.config import load_scenario
+    from rvc.sim.tissue import DOUBLE_PUNCTURE
+    from rvc.sim.world import SimWorld
+
+    world = SimWorld(load_scenario(None), render=False)
+    before = len(world.truth().damage)
+    world.tissue.state.damage.append(DOUBLE_PUNCTURE)  # pierced, then withdrawn: the flag is down, the record stays
+    g = world.truth()
+    assert not g.double_punctured and g.double_punctured_since(before) and not g.double_punctured_since(before + 1)
+
+
 def test_lifting_off_releases_contact_and_breathing_moves_the_tissue():
     eye, vessel, p, axis = _setup()
     mech = NeedleTissue(eye, EyeConfig(), NeedleConfig())

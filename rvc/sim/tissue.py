@@ -41,6 +41,7 @@ from rvc.sim.eye import VEIN, Eye
 
 FREE, CONTACT, TENTING, LUMEN = "free", "contact", "tenting", "lumen"
 LIFTED_M = 50e-6  # a tip this far above the surface is out of the tissue, wherever it left the vessel
+DOUBLE_PUNCTURE = "double puncture: needle through the far vessel wall"
 
 
 @dataclass
@@ -61,7 +62,7 @@ class TissueState:
     puncture_time: float | None = None
     puncture_tip: np.ndarray | None = None  # true tip at the moment the wall gave, world
     double_puncture_time: float | None = None
-    damage: list[str] = field(default_factory=list)
+    damage: list[str] = field(default_factory=list)  # every harm done, in order (once per kind and contact)
     pop_intensity: float = 0.0
 
 
@@ -81,6 +82,7 @@ class NeedleTissue:
         self._cut_origin: np.ndarray | None = None  # kinematic tip at first contact, eye frame
         self._far_origin: np.ndarray | None = None  # kinematic tip when the tip met the inner wall
         self._release_lag = self._release_dimple = 0.0
+        self._site_damage: set[str] = set()  # the kinds of damage recorded since this contact began
         self._entered = False  # the tip has been inside the lumen proper since the puncture
 
     def step(self, kin_tip_w: np.ndarray, axis_w: np.ndarray, eye_offset: np.ndarray, t: float) -> TissueState:
@@ -196,7 +198,7 @@ class NeedleTissue:
         heading = n[:2] / max(np.linalg.norm(n[:2]), 1e-9)
         if float(np.dot(p[:2] - self._far_origin[:2], heading)) >= v.far_wall_tenting_m:
             s.double_puncture_time = t
-            self._damage("double puncture: needle through the far vessel wall")
+            self._damage(DOUBLE_PUNCTURE)
             return tip
         held = offset * (r_in / radial)
         return np.array([*(hit.point + held[:2]), zc + held[2]])
@@ -221,9 +223,13 @@ class NeedleTissue:
         s.dimple_depth = s.pop_intensity = 0.0
         s.contact_xy = s.contact_time = s.puncture_time = s.puncture_tip = s.double_puncture_time = None
         self._cut_origin = None
+        self._site_damage.clear()
 
     def _damage(self, what: str):
-        if what not in self.state.damage:
+        """Record ``what`` once per contact: a later contact that does the same harm again (the next
+        site of a campaign's eye, a second insertion) is recorded again."""
+        if what not in self._site_damage:
+            self._site_damage.add(what)
             self.state.damage.append(what)
 
     def needle_inside(self, points_w: np.ndarray, eye_offset: np.ndarray) -> np.ndarray:

@@ -21,7 +21,7 @@ from rvc.sim.clock import SimClock
 from rvc.sim.eye import Eye
 from rvc.sim.microscope import CameraState, MicroscopeRenderer, RenderScene, project
 from rvc.sim.sher import SimSher
-from rvc.sim.tissue import NeedleTissue
+from rvc.sim.tissue import DOUBLE_PUNCTURE, NeedleTissue
 from rvc.types import Frame
 
 START_HEIGHT_M = 1.2e-3  # tip above the retina at q = 0
@@ -48,6 +48,11 @@ class GroundTruth:
     double_punctured: bool
     damage: tuple[str, ...]
     px_per_mm: float
+
+    def double_punctured_since(self, n_damage: int) -> bool:
+        """Whether the far wall was pierced since the first ``n_damage`` entries of ``damage``: now, or
+        earlier in a contact the needle has since been withdrawn from (which clears ``double_punctured``)."""
+        return self.double_punctured or DOUBLE_PUNCTURE in self.damage[n_damage:]
 
     def as_json(self) -> dict:
         um = lambda v: None if v is None else [round(float(x) * 1e6, 3) for x in v]  # noqa: E731

@@ -142,7 +142,8 @@ class TrialRecorder:
         self.contact_kin = None  # kinematic tip then
         self.contact_t = None
         self.contact_px = None  # true tip then: the placement
-        self.puncture_kin = None
+        self.puncture_kin = None  # kinematic tip at the last puncture (a withdrawn and reinserted needle's own)
+        self._punctured = False
         self.truth_rows: list[dict] = []
         self.speed_max = 0.0  # speed of the robot's tip (true joints, no tissue) over 20 ms windows, m/s
         self.stop_tip = None  # that tip when the procedure stopped (aborted or E-stopped)
@@ -167,8 +168,9 @@ class TrialRecorder:
             self.contact_kin, self.contact_t, self.contact_px = pose.translation.copy(), g.t, g.tip_px.copy()
             if self.target_m is not None:  # moved with the eye; seen by the microscope as it is now (zoomed, bumped)
                 self.contact_goal_px = project(w.camera_state, (self.target_m + w.eye_offset(g.t))[None])[0]
-        if self.puncture_kin is None and g.punctured:
+        if g.punctured and not self._punctured:
             self.puncture_kin = pose.translation.copy()
+        self._punctured = g.punctured
 
     def frame(self) -> None:
         self.truth_rows.append(self.world.truth().as_json())
@@ -258,7 +260,7 @@ def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int,
         "contact_detected_early": bool(contact_stop is not None and (rec.contact_t is None or contact_stop < rec.contact_t)),
         "puncture_overshoot_um": None if d_punct is None else [float(x) for x in d_punct],
         "in_lumen": g.phase == "lumen",
-        "double_puncture": g.double_punctured,
+        "double_puncture": g.double_punctured_since(damage_before),
         "damage": list(g.damage[damage_before:]),
         "tip_speed_max_mm_s": rec.speed_max * 1e3,
         "motion_after_stop_um": rec.after_stop_max * 1e6,
@@ -266,7 +268,7 @@ def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int,
         "sim_s": world.clock.now() - t_start,
         "events": [[round(t - t_start, 4), e, m] for t, e, m in loop.events],
     }
-    result["success"] = bool(st.phase is Phase.HOLD and g.phase == "lumen" and not g.double_punctured
+    result["success"] = bool(st.phase is Phase.HOLD and g.phase == "lumen" and not result["double_puncture"]
                              and not result["damage"] and xy_um is not None and xy_um <= SUCCESS_XY_UM)
     result["telemetry"] = loop.records[:]
     result["truth"] = rec.truth_rows

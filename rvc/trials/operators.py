@@ -224,11 +224,11 @@ def run_operator_trial(world: SimWorld, model: OperatorModel, goal_px, index: in
         "contact_overshoot_um": None if contact_kin is None or seen_contact_t is None else float(
             np.linalg.norm(_at(rows, seen_contact_t - t_start) - contact_kin) * 1e6),
         "puncture_overshoot_um": None if puncture_kin is None or hold_t is None else [float(x) for x in (final - puncture_kin) * 1e6],
-        "in_lumen": g.phase == "lumen", "double_puncture": g.double_punctured,
+        "in_lumen": g.phase == "lumen", "double_puncture": g.double_punctured_since(damage_before),
         "damage": list(g.damage[damage_before:]), "submovements": moves,
         "sim_s": world.clock.now() - t_start, "wall_s": time.perf_counter() - wall0,
     }
-    result["success"] = bool(phase == "hold" and g.phase == "lumen" and not g.double_punctured and not result["damage"]
+    result["success"] = bool(phase == "hold" and g.phase == "lumen" and not result["double_puncture"] and not result["damage"]
                              and xy_um is not None and xy_um <= SUCCESS_XY_UM)
     result["telemetry"], result["truth"] = rows, truth
     _withdraw(world, model, hand, axis, t_start)
