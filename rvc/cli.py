@@ -292,15 +292,15 @@ def _train(args) -> int:
 CONTACT_CARD = Path("models/contact_ncc.json")
 
 
-def _contact_sequences(scenario, n: int, seeds: range, start: int, speed: float | None = None):
-    """``n`` contact sequences (lowered at ``speed`` m/s, default the sequences' own)."""
-    from rvc.sim.sequences import LOWER_SPEED, contact_sequence
+def _contact_sequences(scenario, n: int, seeds: range, start: int, speed: float):
+    """``n`` contact sequences lowered at ``speed`` m/s."""
+    from rvc.sim.sequences import contact_sequence
 
     show = _progress("render contact sequences")
     out, k = [], start
     while len(out) < n:
         try:
-            out.append(contact_sequence(scenario, seeds[k], speed=speed or LOWER_SPEED))
+            out.append(contact_sequence(scenario, seeds[k], speed=speed))
         except RuntimeError as e:  # an eye with no vein near the view is no example
             print(f"skipped: {e}")
         k += 1
@@ -311,8 +311,9 @@ def _contact_sequences(scenario, n: int, seeds: range, start: int, speed: float 
 def _tune(args) -> int:
     from rvc.perception.contact_tune import drop_curve, score, tune_gamma
     from rvc.sim.datasets import TRAIN_SEEDS
+    from rvc.sim.sequences import LOWER_SPEED
 
-    seqs = _contact_sequences(load_scenario(args.scenario), args.examples, TRAIN_SEEDS, 5000)
+    seqs = _contact_sequences(load_scenario(args.scenario), args.examples, TRAIN_SEEDS, 5000, LOWER_SPEED)
     curves = [drop_curve(s, args.template_px, args.roi_px) for s in seqs]
     gamma = tune_gamma(curves, seqs)
     expected = score(curves, seqs, gamma)
@@ -333,13 +334,14 @@ def _eval_contact(args) -> dict:
     from rvc.perception.tip_detector import TipDetector
     from rvc.procedure.navigation import ProcedureParams
     from rvc.sim.datasets import HELDOUT_SEEDS
+    from rvc.sim.sequences import LOWER_SPEED
 
     if not CONTACT_CARD.is_file():
         raise RuntimeError(f"{CONTACT_CARD} not found: run `rvc tune contact` first")
     card = json.loads(CONTACT_CARD.read_text())
     if args.lower_speed is not None and not 0 < args.lower_speed <= 2:
         raise ValueError(f"--lower-speed must be in (0, 2] mm/s, got {args.lower_speed}")
-    speed = args.lower_speed * 1e-3 if args.lower_speed is not None else ProcedureParams().lower_speed_m_s
+    speed = args.lower_speed * 1e-3 if args.lower_speed is not None else LOWER_SPEED
     seqs = _contact_sequences(load_scenario(args.scenario), args.n, HELDOUT_SEEDS, args.start, speed)
     curves = [drop_curve(s, card["template_px"], card["roi_px"]) for s in seqs]
     ncc = [first_detection(c, card["gamma"]) for c in curves]
