@@ -234,3 +234,45 @@ def test_a_tip_lifted_out_of_the_tissue_anywhere_is_free_again():
     far[2] = eye.surface_z(far[:2]) + 0.2e-3
     st = mech.step(far, axis, ZERO, t + 1.0)
     assert st.phase == FREE and st.vessel == -1
+
+
+def test_a_tip_in_the_lumen_stays_there_where_an_artery_crosses_the_vein():
+    """Inside the punctured vein the vein's own wall holds the tip, whatever vessel's centreline is
+    nearer: where an artery crosses the vein the nearest one is the artery's, and a tip in the vein's
+    upper lumen, above the artery's top, was taken for withdrawn (session 23, trial 18: it was then said
+    to cut the artery)."""
+    eye, _, _, _ = _setup()
+    vi, k = 7, 178  # vein 7 of this eye meets an artery here
+    vein = eye.vessels[vi]
+    p = vein.xy[k]
+    tang = vein.xy[k + 1] - vein.xy[k - 1]
+    tang /= np.linalg.norm(tang)
+    side = np.array([-tang[1], tang[0]])  # across the vein, toward the artery
+    heading = (tang + 0.3 * side) / np.linalg.norm(tang + 0.3 * side)  # along the vein, a little toward it
+    axis = np.array([np.cos(PITCH) * heading[0], np.cos(PITCH) * heading[1], -np.sin(PITCH)])
+    assert vein.kind == VEIN and eye.nearest_vessel(p).index == vi
+    mech = NeedleTissue(eye, EyeConfig(), NeedleConfig())
+    z, t = _lower_to_contact(mech, eye, p, axis)
+    kin = np.array([p[0], p[1], z])
+    while mech.state.puncture_time is None:
+        kin = kin + STEP * axis
+        t += 1e-3
+        mech.step(kin, axis, ZERO, t)
+    t += 1.0
+    st = mech.step(kin, axis, ZERO, t)  # the release is over
+    # inside the vein's lumen, 0.4 of its radius off its centreline and high in it, where the artery is nearer
+    at = p + 0.4 * vein.radius[k] * side
+    own = eye.nearest_vessel(at, vessel=vi)
+    r_in = own.radius - vein.wall_m
+    goal = np.array([*at, eye.vessel_center_z(own.point, own.radius) + 0.8 * np.sqrt(r_in**2 - own.distance**2)])
+    artery = eye.nearest_vessel(at)
+    assert eye.vessels[artery.index].kind != VEIN
+    za = eye.vessel_center_z(artery.point, artery.radius)
+    assert goal[2] > za and np.hypot(artery.distance, goal[2] - za) > artery.radius  # outside the artery, above it
+    start = st.tip.copy()
+    for f in np.linspace(0.0, 1.0, 100)[1:]:
+        t += 1e-3
+        st = mech.step(start + f * (goal - start), axis, ZERO, t)
+        assert st.phase == LUMEN, f"left the lumen at {f:.2f} of the way"
+    assert st.double_puncture_time is None and st.damage == []
+    assert np.allclose(st.tip, goal)

@@ -96,9 +96,9 @@ class Eye:
         slope = rho / np.sqrt(self.radius_m**2 - rho**2)  # the cup's steepest within r of xy
         return z > float(self.retina_z(xy[0], xy[1])) + r * (2.0 - 2.0 * EMBED_FRACTION + slope)
 
-    def nearest_vessel(self, xy, kind: str | None = None) -> VesselHit | None:
-        """Nearest vessel centreline to ``xy`` (optionally only veins or arteries),
-        searched within ``GRID_M`` of the point; ``None`` when none is that close."""
+    def nearest_vessel(self, xy, kind: str | None = None, vessel: int | None = None) -> VesselHit | None:
+        """Nearest vessel centreline to ``xy`` (optionally only veins or arteries, or only vessel
+        number ``vessel``), searched within ``GRID_M`` of the point; ``None`` when none is that close."""
         p = np.asarray(xy, float)[:2]
         cell = tuple(np.floor((p - self.center_xy) / GRID_M).astype(int))
         cand = self._grid.get(cell)
@@ -106,8 +106,10 @@ class Eye:
             return None
         if kind is not None:
             cand = cand[self._seg_kind[cand] == kind]
-            if len(cand) == 0:
-                return None
+        if vessel is not None:
+            cand = cand[self._seg_vessel[cand] == vessel]
+        if len(cand) == 0:
+            return None
         a, d = self._seg_a[cand], self._seg_b[cand] - self._seg_a[cand]
         t = np.clip(np.einsum("ij,ij->i", p - a, d) / self._seg_len2[cand], 0.0, 1.0)
         proj = a + t[:, None] * d

@@ -171,12 +171,18 @@ class NeedleTissue:
         s.lag = self._release_lag * (1.0 - frac)
         s.dimple_depth = self._release_dimple * (1.0 - frac)
         tip = p - s.lag * n
-        if tip[2] > eye.surface_z(tip[:2]) + LIFTED_M:  # out of the tissue, wherever it left the vessel
+        # the punctured vessel's own wall, not the nearest vessel's: where an artery crosses the vein
+        # the nearest centreline can be the artery's with the tip inside the vein (paper campaign,
+        # session 23, trial 18: the tip in the lumen taken for withdrawn, then "cutting" the artery)
+        hit = eye.nearest_vessel(tip[:2], vessel=s.vessel)
+        zc = None if hit is None else eye.vessel_center_z(hit.point, hit.radius)
+        top = eye.surface_z(tip[:2])
+        if hit is not None and hit.distance < hit.radius:
+            top = max(top, zc + float(np.sqrt(hit.radius**2 - hit.distance**2)))
+        if tip[2] > top + LIFTED_M:  # out of the tissue, wherever it left the vessel
             return self._withdrawn(tip)
-        hit = eye.nearest_vessel(tip[:2])
         if hit is None:
             return tip
-        zc = eye.vessel_center_z(hit.point, hit.radius)
         offset = np.array([*(tip[:2] - hit.point), tip[2] - zc])
         radial = float(np.linalg.norm(offset))
         r_in = max(hit.radius - v.wall_m, 1e-6)
@@ -239,8 +245,8 @@ class NeedleTissue:
         if s.puncture_time is None or s.vessel < 0:
             return inside
         for i, q in enumerate(np.asarray(points_w) - eye_offset):
-            hit = self.eye.nearest_vessel(q[:2])
-            if hit is None or hit.index != s.vessel or hit.distance > hit.radius:
+            hit = self.eye.nearest_vessel(q[:2], vessel=s.vessel)
+            if hit is None or hit.distance > hit.radius:
                 if i > 0:
                     break
                 continue
