@@ -150,3 +150,39 @@ def test_the_console_protocol_starts_from_the_bench_and_clicks_each_site_after_t
         assert t["outcome"] == "hold" and t["in_lumen"] and t["success"], t["message"]
     with pytest.raises(ValueError, match="unknown protocol 'bench'"):
         run_eye(load_scenario(), eye=0, per_eye=1, mpc_from=0, detectors=oracle_detectors, protocol="bench")
+
+
+def test_a_fresh_plan_whose_warm_start_stalls_is_solved_again_from_the_cold_guess():
+    import dataclasses
+
+    from rvc.control.rcm_trajectory import RcmTrajectoryOptimizer
+    from rvc.procedure.loop import ProcedureLoop
+    from rvc.sim.world import SimWorld
+
+    class Stalls(RcmTrajectoryOptimizer):
+        """Every warm-started solve stops short of convergence (and, with ``cold_too``, every solve)."""
+
+        def __init__(self, cold_too: bool):
+            super().__init__()
+            self.cold_too, self.calls = cold_too, []
+
+        def solve(self, *args, warm_start: bool = True, **kw):
+            self.calls.append(warm_start)
+            plan = super().solve(*args, warm_start=warm_start, **kw)
+            return dataclasses.replace(plan, success=False, status="1") if warm_start or self.cold_too else plan
+
+    world = SimWorld(load_scenario())
+    pose = world.kin.tip_pose(world.robot.q_true)
+    goal = pose.translation + 65e-6 * pose.rotation[:, 2]
+    for cold_too in (False, True):
+        opt = Stalls(cold_too)
+        loop = ProcedureLoop(world.robot, world.camera, *oracle_detectors(world), kin=world.kin, optimizer=opt)
+        loop.set_rcm()
+        if cold_too:
+            with pytest.raises(RuntimeError, match="did not converge"):
+                loop._plan_to(goal, 2.6, world.clock.now())
+            assert loop.plan is None
+        else:
+            loop._plan_to(goal, 2.6, world.clock.now())
+            assert loop.plan.success and np.allclose(loop.plan.p[-1], goal, atol=1e-7)
+        assert opt.calls == [True, False]

@@ -268,8 +268,13 @@ class ProcedureLoop:
         else:
             V0 = self.kin.body_jacobian(js.q) @ self._qd_sent
             R_goal = rcm_goal_rotation(self.kin, js.q, waypoint, self.state.rcm_m)
-            plan = self.optimizer.solve(pose.translation, pose.rotation, V0, waypoint, R_goal, self.state.rcm_m,
-                                        max(duration_s, MIN_MOVE_S))
+            args = (pose.translation, pose.rotation, V0, waypoint, R_goal, self.state.rcm_m, max(duration_s, MIN_MOVE_S))
+            plan = self.optimizer.solve(*args)
+            if not plan.success:
+                # warm-started from the last plan to the same goal, the interior-point solver can stall: an
+                # insertion paused and resumed re-solved its own problem from its own solution and ran out of
+                # iterations (101) where the smoothstep guess converges in 3 (session 24, a paper campaign)
+                plan = self.optimizer.solve(*args, warm_start=False)
             if not plan.success:
                 raise RuntimeError(f"the RCM trajectory optimiser did not converge ({plan.status})")
         self._solve_ms = (time.perf_counter() - t0) * 1e3
