@@ -33,6 +33,15 @@ def _lower_to_contact(mech, eye, p, axis, t=0.0):
     return z, t
 
 
+def _insert_to_puncture(mech, k, axis, t):
+    """Forward along the needle in STEP increments until the vein wall gives; the kinematic tip and time then."""
+    while mech.state.puncture_time is None:
+        k = k + STEP * axis
+        t += 1e-3
+        mech.step(k, axis, ZERO, t)
+    return k, t
+
+
 def test_contact_happens_at_the_surface():
     eye, vessel, p, axis = _setup()
     mech = NeedleTissue(eye, EyeConfig(), NeedleConfig())
@@ -180,11 +189,7 @@ def test_far_wall_holds_a_vertical_push_and_gives_to_forward_travel():
     eye, vessel, p, axis = _setup()
     mech = NeedleTissue(eye, EyeConfig(), NeedleConfig())
     z, t = _lower_to_contact(mech, eye, p, axis)
-    k = np.array([p[0], p[1], z])
-    while mech.state.puncture_time is None:
-        k = k + STEP * axis
-        t += 1e-3
-        mech.step(k, axis, ZERO, t)
+    k, t = _insert_to_puncture(mech, np.array([p[0], p[1], z]), axis, t)
     t += 1.0  # let the release finish
     for _ in range(300):  # 150 um straight down: the far wall is pressed, not cut
         k = k - np.array([0, 0, STEP])
@@ -253,11 +258,7 @@ def test_a_tip_in_the_lumen_stays_there_where_an_artery_crosses_the_vein():
     assert vein.kind == VEIN and eye.nearest_vessel(p).index == vi
     mech = NeedleTissue(eye, EyeConfig(), NeedleConfig())
     z, t = _lower_to_contact(mech, eye, p, axis)
-    kin = np.array([p[0], p[1], z])
-    while mech.state.puncture_time is None:
-        kin = kin + STEP * axis
-        t += 1e-3
-        mech.step(kin, axis, ZERO, t)
+    kin, t = _insert_to_puncture(mech, np.array([p[0], p[1], z]), axis, t)
     t += 1.0
     st = mech.step(kin, axis, ZERO, t)  # the release is over
     # inside the vein's lumen, 0.4 of its radius off its centreline and high in it, where the artery is nearer

@@ -81,9 +81,12 @@ class Eye:
         z = float(self.retina_z(xy[0], xy[1]))
         hit = self.nearest_vessel(xy)
         if hit is not None and hit.distance < hit.radius:
-            zc = self.vessel_center_z(hit.point, hit.radius)
-            z = max(z, zc + np.sqrt(hit.radius**2 - hit.distance**2))
+            z = max(z, self.vessel_top_z(hit))
         return z
+
+    def vessel_top_z(self, hit: VesselHit) -> float:
+        """Height of the top of the vessel ``hit`` over the queried point (within its radius)."""
+        return self.vessel_center_z(hit.point, hit.radius) + float(np.sqrt(hit.radius**2 - hit.distance**2))
 
     def clear_above(self, xy, z: float) -> bool:
         """Whether height ``z`` is certainly above the tissue at ``xy`` (``z > surface_z(xy)``), known

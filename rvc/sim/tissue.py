@@ -178,7 +178,7 @@ class NeedleTissue:
         zc = None if hit is None else eye.vessel_center_z(hit.point, hit.radius)
         top = eye.surface_z(tip[:2])
         if hit is not None and hit.distance < hit.radius:
-            top = max(top, zc + float(np.sqrt(hit.radius**2 - hit.distance**2)))
+            top = max(top, eye.vessel_top_z(hit))
         if tip[2] > top + LIFTED_M:  # out of the tissue, wherever it left the vessel
             return self._withdrawn(tip)
         if hit is None:
