@@ -135,12 +135,11 @@ def _goal(console):
 
 def _start(page, ctrl, press: str = "click") -> None:
     """Clicks 2 and 3: Set RCM, then Start once it is enabled (``press``: click, or dispatch a DOM click)."""
-    rcm = page.get_by_role("button", name="Set RCM")
-    rcm.click() if press == "click" else rcm.dispatch_event("click")
+    page.get_by_role("button", name="Set RCM").click() if press == "click" else _press(page, "Set RCM")
     _wait(page, lambda: ctrl.snapshot().rcm_m is not None, 30, "the RCM point")
     start = page.get_by_role("button", name="Start")
     _wait(page, start.is_enabled, 30, "Start to be enabled")
-    start.click() if press == "click" else start.dispatch_event("click")
+    start.click() if press == "click" else _press(page, "Start")
     _wait(page, lambda: ctrl.snapshot().elapsed_s is not None, 30, "the procedure to start")
 
 
@@ -214,12 +213,10 @@ def test_one_operator_controls_and_leaving_stops_safely(console, browser):
     assert b.get_by_text("View only.").is_visible()
     assert not b.get_by_role("button", name="Set RCM").is_enabled()
 
-    # Two live tabs starve this CPU: Playwright's actionability checks (stable for two animation frames)
-    # can wait for ages, so these button presses are dispatched as DOM clicks.
-    b.get_by_role("button", name="Take control").dispatch_event("click")  # control moves to B, then back to A
-    _wait(a, lambda: a.get_by_text("View only.").is_visible(), 30, "A to become view-only")
-    a.get_by_role("button", name="Take control").dispatch_event("click")
-    _wait(a, lambda: a.get_by_text("You have control.").is_visible(), 20, "A to take control back")
+    _press(b, "Take control")  # control moves to B, then back to A
+    _wait(a, lambda: a.get_by_text("View only.").is_visible(), 60, "A to become view-only")
+    _press(a, "Take control")
+    _wait(a, lambda: a.get_by_text("You have control.").is_visible(), 60, "A to take control back")
 
     a.bring_to_front()
     _click_pixel(a, client_a, _goal(console))
@@ -235,6 +232,15 @@ def test_one_operator_controls_and_leaving_stops_safely(console, browser):
     s = _wait_state(ctrl, lambda n: n.sim_t > s.sim_t + 0.6, 30)  # the joints settle (servo lag)
     _wait_state(ctrl, lambda n: n.sim_t > s.sim_t + 0.3, 30)
     assert np.abs(ctrl.world.robot.q_true - s.q).max() < 1e-7
+
+
+def _press(page, name: str, timeout_s: float = 120, exact: bool = False) -> None:
+    """Press a button by dispatching a DOM click once it is in the page.  Two live tabs starve this CPU:
+    the page can take tens of seconds to render a panel change, and Playwright's actionability checks
+    (stable for two animation frames) can wait for ages, so neither is left to Playwright's 30 s default."""
+    button = page.get_by_role("button", name=name, exact=exact)
+    _wait(page, lambda: button.count() > 0, timeout_s, f"the {name!r} button", step_ms=250)
+    button.dispatch_event("click", timeout=timeout_s * 1e3)
 
 
 def _wait_state(ctrl, cond, timeout_s: float):
@@ -311,11 +317,11 @@ def test_test_mode_new_eye_and_a_manual_jog_in_chromium(console, browser):
     page, _ = _open(browser, console)
     page.get_by_text("Test mode (simulated SHER)").click()
     seed0 = ctrl.world.scenario.seed
-    page.get_by_role("button", name="New eye").dispatch_event("click")
+    _press(page, "New eye")
     _wait(page, lambda: ctrl.world.scenario.seed != seed0, 60, "the new eye")
     _wait(page, lambda: "default, seed" in page.locator("body").inner_text(), 30, "the eye readout")
     z0 = ctrl.world.kin.tip_pose(ctrl.world.robot.q_true).translation[2]
-    page.get_by_role("button", name="Up", exact=True).dispatch_event("click")
+    _press(page, "Up", exact=True)
     _wait(page, lambda: ctrl.world.kin.tip_pose(ctrl.world.robot.q_true).translation[2] - z0 > 95e-6, 30,
           "the jog up (100 um)")
     page.wait_for_timeout(1500)
