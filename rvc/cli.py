@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -21,6 +22,37 @@ def _device(args) -> str:
     device = resolve_device(args.device)
     print(f"networks on {describe(device)}", flush=True)
     return str(device)
+
+
+def _at_least(lo: int):
+    """argparse type: an integer >= ``lo`` (argparse names the option in its error)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < lo:
+            raise argparse.ArgumentTypeError(f"must be at least {lo}, got {value}")
+        return value
+    return parse
+
+
+COUNT, INDEX = _at_least(1), _at_least(0)
+
+
+def _check_writable(option: str, path: str) -> None:
+    """An output path (``--out``, the console's ``--record-dir``) that cannot be written is refused before
+    any work: the folder it is in (or the folder itself) must be creatable under a writable folder.
+    Nothing is created here."""
+    target = Path(path).absolute()
+    start = target if target.is_dir() else target.parent
+    base = next(a for a in (start, *start.parents) if a.exists())
+    if not base.is_dir():
+        raise ValueError(f"{option} {path}: {base} is a file, not a folder")
+    try:
+        tempfile.TemporaryFile(dir=base).close()
+    except OSError as e:
+        raise ValueError(f"{option} {path}: cannot write in {base} ({e.strerror})") from None
 
 
 def _render(args) -> int:
@@ -476,8 +508,6 @@ def _quantize(args) -> int:
     from rvc.perception.weights import load_weights
     from rvc.sim.datasets import TRAIN_SEEDS, tip_samples
 
-    if args.n < 1:
-        raise ValueError(f"--n must be >= 1, got {args.n}")
     torch.set_num_threads(args.threads)
     weights = Path(args.weights) if args.weights else DEFAULT_WEIGHTS
     net = load_weights(TipNet(), weights)
@@ -515,8 +545,6 @@ def _trials(args) -> int:
 
     if args.per_eye is None:
         args.per_eye = {"autonomous": 6, "assisted": 8, "freehand": 2}[args.mode]
-    if args.eyes < 1 or args.per_eye < 1 or args.jobs < 1:
-        raise ValueError("--eyes, --per-eye and --jobs must be at least 1")
     if args.protocol == "console" and args.mode != "autonomous":
         raise ValueError("--protocol console starts autonomous trials from the console's bench; the operator "
                          "modes have their own start")
@@ -539,8 +567,6 @@ def _faults(args) -> int:
 
     kinds = list(FAULTS) if args.kinds is None else [k.strip() for k in args.kinds.split(",") if k.strip()]
     phases = list(PHASES) if args.phases is None else [k.strip() for k in args.phases.split(",") if k.strip()]
-    if args.seeds < 1:
-        raise ValueError("--seeds must be at least 1")
     base = load_scenario(args.scenario)
     seeds = [base.seed + 100 + k for k in range(args.seeds)]
 
@@ -591,6 +617,8 @@ def _console(args) -> int:
     from app.server import serve
     from rvc.trials.campaign import real_detectors
 
+    if args.record_dir and not args.replay:
+        _check_writable("--record-dir", args.record_dir)
     console = serve(load_scenario(args.scenario), args.host, args.port, args.allow_remote, args.passcode,
                     detectors=partial(real_detectors, int8=args.int8, device=_device(args)), feed_fps=args.feed_fps,
                     replay=Path(args.replay) if args.replay else None,
@@ -616,21 +644,21 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("render", help="render microscope frames of a scripted needle path")
     r.add_argument("--scenario", default=None, help="scenario TOML (default: the shipped default)")
-    r.add_argument("--frames", type=int, default=300)
+    r.add_argument("--frames", type=COUNT, default=300)
     r.add_argument("--out", required=True, help="output folder for frame_NNNN.png and truth.jsonl")
     r.set_defaults(func=_render)
 
     d = sub.add_parser("dataset", help="render a labelled tip image set from the simulator")
     d.add_argument("kind", choices=["tip", "puncture"])
     d.add_argument("--split", choices=["train", "heldout"], default="train", help="seed range: never shared")
-    d.add_argument("--n", type=int, default=None, help="images (tip: 1500) or events (puncture: 220 train, 50 heldout)")
-    d.add_argument("--start", type=int, default=None, help="offset into the split's seed range (tip: default 0, "
+    d.add_argument("--n", type=COUNT, default=None, help="images (tip: 1500) or events (puncture: 220 train, 50 heldout)")
+    d.add_argument("--start", type=INDEX, default=None, help="offset into the split's seed range (tip: default 0, "
                    f"puncture: default {PUNCTURE_SEED_OFFSET}; puncture writers on disjoint offsets can share --out)")
     d.add_argument("--vein-share", type=float, default=0.0, help="tip: share of images with the tip where a "
                    "procedure puts it, near a vein running along the needle (the rest anywhere in the field)")
     d.add_argument("--junction-share", type=float, default=0.0, help="tip: share of those vein sites within 0.15 mm "
                    "of where the vein meets another vessel")
-    d.add_argument("--procedures", type=int, default=None, metavar="EYES",
+    d.add_argument("--procedures", type=COUNT, default=None, metavar="EYES",
                    help="tip: frames of the autonomous procedure itself, six back to back on each of EYES eyes "
                    "(every 4th frame and every tracker miss over 4 px; --start offsets the eye numbers)")
     d.add_argument("--speeds", type=float, nargs=2, default=(0.05, 0.3), metavar=("LO", "HI"),
@@ -647,20 +675,20 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("kind", choices=["tip", "puncture"])
     t.add_argument("--data", default=None, help="dataset folder, with train/ in it (tip: data/tip, rendered there "
                                                  "first if missing; puncture: data/puncture, from `rvc dataset puncture`)")
-    t.add_argument("--n", type=int, default=None, help="training images (tip: 1500) or events (puncture: all)")
-    t.add_argument("--steps", type=int, default=None, help="tip: 1500, puncture: 3000 head, 700 full")
-    t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--threads", type=int, default=2)
+    t.add_argument("--n", type=COUNT, default=None, help="training images (tip: 1500) or events (puncture: all)")
+    t.add_argument("--steps", type=COUNT, default=None, help="tip: 1500, puncture: 3000 head, 700 full")
+    t.add_argument("--seed", type=INDEX, default=0)
+    t.add_argument("--threads", type=COUNT, default=2)
     t.add_argument("--lr", type=float, default=None, help="peak learning rate of the one-cycle schedule (tip: 2e-3, puncture: 3e-3 head, 1e-3 full)")
     t.add_argument("--init", default=None, help="continue from these weights instead of from scratch")
     t.add_argument("--encoder-init", default=None, help="puncture: start the encoder from these tip-network weights (head stage: models/tip_net.pt)")
-    t.add_argument("--batch", type=int, default=None, help="images (tip: 16) or clips (puncture: 32 head, 2 full) per step")
+    t.add_argument("--batch", type=COUNT, default=None, help="images (tip: 16) or clips (puncture: 32 head, 2 full) per step")
     t.add_argument("--stage", choices=["head", "full"], default="head",
                    help="puncture: head = encoder from the tip network, frozen, recurrent head trained on cached "
                         "features (minutes); full = end to end with the paper's loss from --init (hours)")
-    t.add_argument("--looks", type=int, default=3, help="puncture head: cached looks per event (1 as rendered + augmented)")
-    t.add_argument("--crop", type=int, default=128, help="tip: side of the training crops, px")
-    t.add_argument("--save-every", type=int, default=50, help="puncture: checkpoint to --out every this many steps")
+    t.add_argument("--looks", type=COUNT, default=3, help="puncture head: cached looks per event (1 as rendered + augmented)")
+    t.add_argument("--crop", type=_at_least(32), default=128, help="tip: side of the training crops, px")
+    t.add_argument("--save-every", type=COUNT, default=50, help="puncture: checkpoint to --out every this many steps")
     t.add_argument("--out", default=None, help="tip: models/tip_net.pt, puncture: models/puncture_net.pt")
     _add_device(t)
     t.set_defaults(func=_train)
@@ -668,8 +696,8 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("eval", help="evaluate a shipped model on freshly rendered held-out data")
     e.add_argument("kind", choices=["tip", "contact", "puncture"])
     e.add_argument("--scenario", default=None)
-    e.add_argument("--n", type=int, default=300, help="images (tip) or sequences (contact, puncture: use 50)")
-    e.add_argument("--start", type=int, default=1000, help="offset into the held-out seed range")
+    e.add_argument("--n", type=COUNT, default=300, help="images (tip) or sequences (contact, puncture: use 50)")
+    e.add_argument("--start", type=INDEX, default=1000, help="offset into the held-out seed range")
     e.add_argument("--weights", default=None)
     e.add_argument("--vein-share", type=float, default=0.0, help="tip: share of images with the tip near a vein "
                    "running along the needle, as in a procedure (see rvc dataset tip)")
@@ -677,43 +705,43 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--set", default=None, help="puncture: score on this rendered held-out set (rvc dataset puncture --split heldout) instead of rendering fresh sequences")
     e.add_argument("--lower-speed", type=float, default=None, metavar="MM_S",
                    help="contact: lower at this speed (mm/s; default the procedure's lower_speed_m_s)")
-    e.add_argument("--tracker-jitter", type=int, default=None, metavar="SEED",
+    e.add_argument("--tracker-jitter", type=INDEX, default=None, metavar="SEED",
                    help="puncture --set: crops re-centred off the tip as the tracker's estimate scatters (seeded)")
     e.add_argument("--int8", action="store_true", help="tip: the network quantised to int8 (rvc quantize)")
-    e.add_argument("--threads", type=int, default=2)
+    e.add_argument("--threads", type=COUNT, default=2)
     e.add_argument("--out", required=True, help="metrics JSON")
     _add_device(e)
     e.set_defaults(func=_eval)
 
     q = sub.add_parser("quantize", help="calibrate the int8 tip network's activation ranges on training frames")
     q.add_argument("--scenario", default=None)
-    q.add_argument("--n", type=int, default=128, help="training frames (a tracking crop each, every fifth whole)")
-    q.add_argument("--start", type=int, default=5000, help="offset into the training seed range")
+    q.add_argument("--n", type=COUNT, default=128, help="training frames (a tracking crop each, every fifth whole)")
+    q.add_argument("--start", type=INDEX, default=5000, help="offset into the training seed range")
     q.add_argument("--vein-share", type=float, default=0.6, help="share of tips near a vein along the needle")
     q.add_argument("--weights", default=None, help="float weights (default: the shipped tip network)")
-    q.add_argument("--threads", type=int, default=2)
+    q.add_argument("--threads", type=COUNT, default=2)
     q.add_argument("--out", default=None, help="ranges file (default: beside the weights, NAME.int8.pt)")
     q.set_defaults(func=_quantize)
 
     u = sub.add_parser("tune", help="choose the NCC contact threshold gamma from example contacts")
     u.add_argument("kind", choices=["contact"])
     u.add_argument("--scenario", default=None)
-    u.add_argument("--examples", type=int, default=14, help="example contacts (the paper used 14)")
+    u.add_argument("--examples", type=COUNT, default=14, help="example contacts (the paper used 14)")
     u.add_argument("--template-px", type=int, default=48)
     u.add_argument("--roi-px", type=int, default=128)
     u.set_defaults(func=_tune)
 
     c = sub.add_parser("trials", help="run a cannulation campaign headless (the paper's 24-trial protocol)")
     c.add_argument("--scenario", default=None)
-    c.add_argument("--eyes", type=int, default=4)
-    c.add_argument("--per-eye", type=int, default=None,
+    c.add_argument("--eyes", type=COUNT, default=4)
+    c.add_argument("--per-eye", type=COUNT, default=None,
                    help="trials per eye (default as in the paper: 6 autonomous, 8 assisted, 2 free-hand on 4 eyes)")
     c.add_argument("--mode", choices=["autonomous", "assisted", "freehand"], default="autonomous",
                    help="who performs the trials: the system, or the modelled surgeon with the SHER or free-hand")
     g = c.add_mutually_exclusive_group()
     g.add_argument("--no-mpc", action="store_true", help="every trial without MPC")
     g.add_argument("--mpc", action="store_true", help="every trial with MPC (default: the first half without)")
-    c.add_argument("--jobs", type=int, default=1, help="eyes run in parallel processes")
+    c.add_argument("--jobs", type=COUNT, default=1, help="eyes run in parallel processes")
     c.add_argument("--protocol", choices=["paper", "console"], default="paper",
                    help="paper: before each trial the operator brings the needle near the target (the paper's "
                         "experiments); console: the needle starts where the console hands it over and each next "
@@ -736,8 +764,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--kinds", default=None, help="comma-separated fault kinds (default: all, and operator_estop)")
     f.add_argument("--phases", default=None,
                    help="comma-separated phases the fault strikes in (default: align,lower,insert,hold)")
-    f.add_argument("--seeds", type=int, default=1, help="eyes per kind and phase")
-    f.add_argument("--jobs", type=int, default=1, help="runs in parallel processes")
+    f.add_argument("--seeds", type=COUNT, default=1, help="eyes per kind and phase")
+    f.add_argument("--jobs", type=COUNT, default=1, help="runs in parallel processes")
     _add_device(f)
     f.add_argument("--out", required=True)
     f.set_defaults(func=_faults)
@@ -767,8 +795,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="time the hot paths")
     b.add_argument("--scenario", default=None)
-    b.add_argument("--frames", type=int, default=200)
-    b.add_argument("--threads", type=int, default=2, help="torch threads of the perception timing")
+    b.add_argument("--frames", type=COUNT, default=200)
+    b.add_argument("--threads", type=COUNT, default=2, help="torch threads of the perception timing")
     b.add_argument("--out", default=None, help="write the figures as JSON here")
     _add_device(b)
     b.set_defaults(func=_bench)
@@ -778,8 +806,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        if getattr(args, "out", None) is not None:
+            _check_writable("--out", args.out)
         return args.func(args)
-    except (ScenarioError, ValueError, RuntimeError) as e:
+    except (ScenarioError, ValueError, RuntimeError, OSError) as e:
         print(f"rvc {args.command}: error: {e}", file=sys.stderr)
         return 2
 

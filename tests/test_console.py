@@ -197,3 +197,10 @@ def test_the_readout_says_when_the_puncture_network_only_advises():
     advising = readout_html(s, 0.09, 0, None, puncture_stops=False)
     assert "Puncture prob. (advisory)" in advising and "0.80" in advising
     assert "(advisory)" not in readout_html(s, 0.09, 0, None, puncture_stops=True)
+
+
+def test_a_recording_folder_that_cannot_be_written_is_refused_before_the_console_serves(tmp_path, capsys):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    assert main(["console", "--record-dir", str(blocker / "recordings")]) == 2
+    assert f"--record-dir {blocker / 'recordings'}: {blocker} is a file, not a folder" in capsys.readouterr().err

@@ -12,14 +12,31 @@ DESIGN_KEYS = {"n_trials", "n_success", "double_punctures", "aborted", "xy_error
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--eyes", "0"], "--eyes"),
-    (["--per-eye", "-1"], "--eyes, --per-eye"),
-    (["--mode", "assisted", "--per-eye", "0"], "--eyes, --per-eye"),
+    (["trials", "--eyes", "0"], "argument --eyes: must be at least 1, got 0"),
+    (["trials", "--per-eye", "-1"], "argument --per-eye: must be at least 1, got -1"),
+    (["trials", "--mode", "assisted", "--per-eye", "0"], "argument --per-eye: must be at least 1"),
+    (["trials", "--jobs", "two"], "argument --jobs: expected an integer, got 'two'"),
+    (["faults", "--seeds", "0"], "argument --seeds: must be at least 1"),
+    (["eval", "tip", "--n", "-1"], "argument --n: must be at least 1, got -1"),
+    (["eval", "tip", "--start", "-5"], "argument --start: must be at least 0, got -5"),
+    (["bench", "--frames", "0"], "argument --frames: must be at least 1"),
+    (["train", "tip", "--crop", "8"], "argument --crop: must be at least 32, got 8"),
 ])
-def test_bad_campaign_arguments_are_refused_before_anything_runs(argv, message, tmp_path, capsys):
-    assert main(["trials", *argv, "--out", str(tmp_path / "c")]) == 2
-    assert message in capsys.readouterr().err
+def test_bad_counts_are_refused_naming_the_option_before_anything_runs(argv, message, tmp_path, capsys):
+    with pytest.raises(SystemExit) as stop:
+        main([*argv, "--out", str(tmp_path / "c")])
+    assert stop.value.code == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "c").exists()
+
+
+@pytest.mark.parametrize("argv", [["trials", "--eyes", "1", "--per-eye", "1"], ["eval", "tip", "--n", "1"],
+                                  ["render", "--frames", "1"]])
+def test_an_out_that_cannot_be_written_is_refused_before_anything_runs(argv, tmp_path, capsys):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    assert main([*argv, "--out", str(blocker / "out")]) == 2
+    assert f"{blocker} is a file, not a folder" in capsys.readouterr().err
+    assert blocker.read_text() == "not a folder"
 
 
 def test_summary_has_the_design_keys_and_counts_from_truth():

@@ -114,7 +114,9 @@ def test_rvc_render_rejects_bad_input(tmp_path, capsys):
     assert main(["render", "--scenario", str(bad), "--frames", "3", "--out", str(tmp_path / "o")]) == 2
     assert "microscope.tilt_deg" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
-    assert main(["render", "--frames", "0", "--out", str(tmp_path / "o")]) == 2
+    with pytest.raises(SystemExit) as stop:
+        main(["render", "--frames", "0", "--out", str(tmp_path / "o")])
+    assert stop.value.code == 2 and "argument --frames: must be at least 1" in capsys.readouterr().err
 
 
 def test_a_breathing_fault_starts_from_rest_and_cycles_at_its_amplitude():
