@@ -53,8 +53,9 @@ def test_pickled_code_is_refused(tmp_path):
 
     evil = tmp_path / "evil.pt"
     torch.save({"x": Evil()}, evil)
-    with pytest.raises(WeightsError, match="corrupt"):
+    with pytest.raises(WeightsError, match="corrupt") as refused:
         load_weights(TipNet(), evil)
+    assert "\n" not in str(refused.value) and "weights_only` set to `False" not in str(refused.value)
 
 
 def test_detector_tracks_and_reacquires(tmp_path):

@@ -36,7 +36,13 @@ def load_tensors(path: Path) -> dict[str, torch.Tensor]:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - torch raises many kinds for a damaged file
-        raise WeightsError(f"weights file {path} is corrupt or not a weights file: {e}") from None
+        # torch's message runs to many lines and suggests weights_only=False, which would run pickled code:
+        # only what was wrong (the line after its "WeightsUnpickler error:", else its first)
+        text = str(e)
+        what = text.split("WeightsUnpickler error:", 1)[1] if "WeightsUnpickler error:" in text else text
+        what = next((line.strip() for line in what.splitlines() if line.strip()), "")
+        raise WeightsError(f"weights file {path} is corrupt or not a weights file ({type(e).__name__}"
+                           f"{': ' + what[:200] if what else ''})") from None
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise WeightsError(f"weights file {path} does not hold a state dict of tensors")
     return state
