@@ -32,6 +32,7 @@ def test_back_to_back_procedures_end_in_hold_with_the_tip_in_the_lumen(tmp_path)
     write_campaign(trials, s, tmp_path)  # and the report of it (issue 6): table and figures
     report = write_report(tmp_path).read_text()
     assert "| placement error xy, um | mean" in report and "mean 9, max 16" in report
+    assert report.count("| hold | yes |") == 2 and "0 double punctures" in report  # each trial's success
     assert {f.name for f in (tmp_path / "figures").glob("*.png")} == {
         "A_B_goals_trajectories.png", "C-J_pixel_error_ncc.png", "K-P_per_trial.png"}
     # same seed, same result

@@ -54,7 +54,7 @@ def test_summary_has_the_design_keys_and_counts_from_truth():
 
 
 def test_failures_are_counted_by_cause_from_the_truth():
-    from rvc.trials.campaign import failure_cause
+    from rvc.trials.report import failure_cause
 
     ok = dict(success=True, outcome="hold", message="holding for injection", in_lumen=True, double_puncture=False,
               damage=[], events=[[7.8, "puncture", "puncture (tip vanished into the vein)"], [7.9, "hold", ""]])

@@ -28,7 +28,7 @@ from rvc.procedure.loop import ProcedureLoop
 from rvc.procedure.navigation import Phase, ProcedureParams
 from rvc.sim.microscope import project
 from rvc.sim.world import SimWorld
-from rvc.trials.report import write_report
+from rvc.trials.report import failure_cause, write_report
 
 CONTROL_DT = 0.004
 TRIAL_LIMIT_S = 150.0
@@ -358,26 +358,6 @@ def _run_operator_eye(world: SimWorld, scenario: Scenario, eye: int, per_eye: in
 def _stats(values) -> dict | None:
     v = [float(x) for x in values if x is not None]
     return None if not v else {"mean": float(np.mean(v)), "median": float(np.median(v)), "max": float(np.max(v)), "n": len(v)}
-
-
-def failure_cause(trial: dict) -> str | None:
-    """Why a trial did not succeed, from the simulator's truth and the stop's own message (None: it
-    succeeded): a hold outside the lumen names the cue that stopped the insertion."""
-    if trial["success"]:
-        return None
-    dp = " (double puncture)" if trial["double_puncture"] else ""
-    if trial["outcome"] != "hold":
-        damage = "" if dp or not trial.get("damage") else f" ({'; '.join(trial['damage'])})"
-        return f"{trial['outcome']}: {trial['message']}{dp}{damage}"
-    if not trial["in_lumen"]:
-        cue = next((m for _, e, m in trial.get("events", ()) if e == "puncture"), "")
-        cue = cue.removeprefix("puncture (").removesuffix(")")
-        return "hold outside the lumen" + (f" (puncture cue: {cue})" if cue else "") + dp
-    if dp:
-        return "hold in the lumen" + dp
-    if trial.get("damage"):
-        return f"hold in the lumen with damage ({'; '.join(trial['damage'])})"
-    return "hold in the lumen, placement over 30 um"
 
 
 def _retried(trial: dict) -> bool:

@@ -28,6 +28,30 @@ ROWS = [("placement error xy, um", "xy_error_um"), ("max RCM error, um", "rcm_er
         ("contact overshoot, um", "contact_overshoot_um"), ("puncture overshoot Dz, um", "puncture_overshoot_dz_um")]
 
 
+def failure_cause(trial: dict) -> str | None:
+    """Why a trial did not succeed, from the simulator's truth and the stop's own message (None: it
+    succeeded): a hold outside the lumen names the cue that stopped the insertion."""
+    if trial["success"]:
+        return None
+    dp = " (double puncture)" if trial["double_puncture"] else ""
+    if trial["outcome"] != "hold":
+        damage = "" if dp or not trial.get("damage") else f" ({'; '.join(trial['damage'])})"
+        return f"{trial['outcome']}: {trial['message']}{dp}{damage}"
+    if not trial["in_lumen"]:
+        cue = next((m for _, e, m in trial.get("events", ()) if e == "puncture"), "")
+        cue = cue.removeprefix("puncture (").removesuffix(")")
+        return "hold outside the lumen" + (f" (puncture cue: {cue})" if cue else "") + dp
+    if dp:
+        return "hold in the lumen" + dp
+    if trial.get("damage"):
+        return f"hold in the lumen with damage ({'; '.join(trial['damage'])})"
+    return "hold in the lumen, placement over 30 um"
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
 def load_campaign(folder: Path):
     summary = json.loads((folder / "summary.json").read_text())
     trials = [json.loads(x) for x in (folder / "trials.jsonl").read_text().splitlines() if x.strip()]
@@ -139,7 +163,7 @@ def write_report(folder: Path) -> Path:
     lines = [f"# Campaign report: {summary['n_trials']} trials", "",
              f"{summary['n_success']} of {summary['n_trials']} succeeded (tip in the lumen at the hold, no double "
              f"puncture, placement within 30 um); {summary['aborted']} ended otherwise; "
-             f"{summary['double_punctures']} double punctures; {summary.get('damage', 0)} with damage. "
+             f"{_count(summary['double_punctures'], 'double puncture')}; {summary.get('damage', 0)} with damage. "
              f"Simulated {summary['realtime_factor']:.2f} x real time. Every figure is from the simulator's ground truth.",
              "", "| metric | ours | paper |", "| --- | --- | --- |"]
     for label, key in ROWS:
@@ -148,12 +172,14 @@ def write_report(folder: Path) -> Path:
     if summary.get("failures"):
         lines += ["", "## Failures by cause", "", "| trials | cause |", "| --- | --- |"]
         lines += [f"| {n} | {cause} |" for cause, n in summary["failures"].items()]
-    lines += ["", "## Trials", "", "| trial | eye | MPC | outcome | xy um | RCM max um | duration s | message |",
-              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines += ["", "## Trials", "", "| trial | eye | MPC | outcome | success | xy um | RCM max um | duration s | "
+              "message (a failed trial: its cause) |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for t in trials:
         xy = "-" if t["xy_error_um"] is None else f"{t['xy_error_um']:.1f}"
-        lines.append(f"| {t['trial'] + 1} | {t['eye_seed']} | {'yes' if t['mpc'] else 'no'} | {t['outcome']} | {xy} | "
-                     f"{t['rcm_error_max_um']:.1f} | {t['duration_s']:.1f} | {t['message'] or ''} |")
+        cause = failure_cause(t)
+        lines.append(f"| {t['trial'] + 1} | {t['eye_seed']} | {'yes' if t['mpc'] else 'no'} | {t['outcome']} | "
+                     f"{'yes' if cause is None else '**no**'} | {xy} | {t['rcm_error_max_um']:.1f} | "
+                     f"{t['duration_s']:.1f} | {cause or t['message'] or ''} |")
     lines += ["", "## Figures", ""]
     for name, caption in made:
         lines += [f"![{caption}](figures/{name})", "", f"*{caption}*", ""]
