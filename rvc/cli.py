@@ -232,7 +232,7 @@ def _procedure_tip_set(args) -> int:
 
     if args.split != "train":
         raise ValueError("--procedures writes training frames only (its eyes are never held out)")
-    if not 1 <= args.procedures <= 200:
+    if args.procedures > 200:  # at least 1: its argparse type
         raise ValueError(f"--procedures must be 1..200 eyes, got {args.procedures}")
     torch.set_num_threads(1)
     start = args.start or 0
