@@ -37,9 +37,10 @@ class Clock(Protocol):
 class TipDetector(Protocol):
     """Needle-tip detection (paper: needle tip detection)."""
 
-    def detect(self, frame: Frame, exclude=()) -> TipEstimate:
+    def detect(self, frame: Frame, exclude=(), in_tissue: bool = False) -> TipEstimate:
         """Tip pixel and confidence in ``frame``; ``exclude``: image discs (u, v, radius) known not to
-        hold the tip (static look-alikes the procedure found, :mod:`rvc.perception.decoy_watch`)."""
+        hold the tip (static look-alikes the procedure found, :mod:`rvc.perception.decoy_watch`);
+        ``in_tissue``: the procedure has the needle on or in the tissue (contact to hold)."""
 
     def reset(self) -> None:
         """Forget the tracked tip (re-acquire on the whole frame next)."""

@@ -92,7 +92,7 @@ class _LookAlike(OracleTipDetector):
             goal, tip = np.array(st.goal_px), np.array(lp.records[-1]["tip_px"])
             self.decoy = goal + self.offset_px * (tip - goal) / np.linalg.norm(tip - goal)
 
-    def detect(self, frame, exclude=()):
+    def detect(self, frame, exclude=(), in_tissue=False):
         est = super().detect(frame)
         if self.decoy is None or any(np.hypot(self.decoy[0] - u, self.decoy[1] - v) <= r for u, v, r in exclude):
             return est

@@ -124,7 +124,7 @@ def test_a_procedure_that_ends_before_the_phase_is_tried_at_the_next_site():
     from rvc.types import TipEstimate
 
     class Blind(OracleTipDetector):
-        def detect(self, frame, exclude=()):
+        def detect(self, frame, exclude=(), in_tissue=False):
             return TipEstimate(320.0, 240.0, 0.0, frame.t)
 
     built = []

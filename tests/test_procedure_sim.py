@@ -56,7 +56,7 @@ def test_an_advisory_puncture_detector_is_shown_but_the_insertion_ends_on_the_ot
 
 
 class _BrokenTip:
-    def detect(self, frame, exclude=()):
+    def detect(self, frame, exclude=(), in_tissue=False):
         raise ValueError("weights gave NaN")
 
     def reset(self):
@@ -106,6 +106,28 @@ def test_mpc_replans_keep_a_slow_insertion_at_its_planned_speed():
     assert off_line.max() < 10e-6
 
 
+@pytest.mark.slow
+def test_the_tip_detector_is_told_the_needle_is_in_the_tissue_from_the_contact_to_the_hold():
+    """The shipped detector tracks with its tissue network there (rvc.perception.tip_detector)."""
+    in_tissue_at = {}
+
+    class Told(OracleTipDetector):
+        def detect(self, frame, exclude=(), in_tissue=False):
+            in_tissue_at[frame.t] = in_tissue
+            return super().detect(frame, exclude, in_tissue)
+
+    def detectors(world):
+        return Told(world, noise_px=0.3, seed=world.scenario.seed), OracleContactDetector(world), \
+            OraclePunctureDetector(world)
+
+    (t,) = run_eye(load_scenario(), eye=0, per_eye=1, mpc_from=1, detectors=detectors)
+    assert t["outcome"] == "hold", t["message"]
+    tel = t["telemetry"]  # each record: the phase after its frame's step; the detector saw the one before
+    told = [in_tissue_at[r["t"]] for r in tel[1:]]
+    assert told == [before["phase"] in ("contact", "insert", "puncture", "hold") for before in tel[:-1]]
+    assert any(told) and not all(told)
+
+
 def test_outside_a_procedure_the_tip_is_detected_at_the_idle_rate_and_on_every_frame_of_one():
     from rvc.procedure.loop import ProcedureLoop
     from rvc.procedure.navigation import Phase
@@ -115,7 +137,7 @@ def test_outside_a_procedure_the_tip_is_detected_at_the_idle_rate_and_on_every_f
     tip, contact, puncture = oracle_detectors(world)
     seen = []
     detect = tip.detect
-    tip.detect = lambda frame, exclude=(): (seen.append(frame.t), detect(frame, exclude))[1]
+    tip.detect = lambda frame, exclude=(), in_tissue=False: (seen.append(frame.t), detect(frame, exclude, in_tissue))[1]
     loop = ProcedureLoop(world.robot, world.camera, tip, contact, puncture, kin=world.kin, idle_detect_period_s=0.1)
     frames = []
     loop.run(world.step, world.clock.now, lambda lp: (frames.append(lp.records[-1]["t"]), False)[1], 1.0)

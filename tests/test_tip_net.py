@@ -41,3 +41,26 @@ def test_one_training_step_reduces_the_loss_on_its_batch():
         opt.step()
         losses.append(float(loss))
     assert losses[-1] < losses[0]
+
+
+def test_the_tissue_network_tracks_the_needle_in_the_tissue_from_the_same_estimate(tmp_path):
+    """``in_tissue`` switches the detector to its tissue network, which tracks on a crop about
+    the free-space network's last estimate (tip_detector module docstring)."""
+    import numpy as np
+
+    from rvc.perception.tip_detector import TipDetector
+    from rvc.perception.weights import save_weights
+    from rvc.types import Frame
+
+    for seed, name in ((0, "free.pt"), (1, "tissue.pt")):
+        torch.manual_seed(seed)
+        save_weights(TipNet(), tmp_path / name)
+    frame = Frame(np.random.default_rng(0).integers(0, 256, (480, 640, 3), dtype=np.uint8), 0.0)
+    both = TipDetector(tmp_path / "free.pt", reacquire_below=0.0, bf16=False, tissue_weights=tmp_path / "tissue.pt")
+    free = TipDetector(tmp_path / "free.pt", reacquire_below=0.0, bf16=False)
+    tissue = TipDetector(tmp_path / "tissue.pt", reacquire_below=0.0, bf16=False)
+    first = both.detect(frame)
+    assert (first.u, first.v) == (free.acquire(frame).u, free.acquire(frame).v)
+    inside, want = both.detect(frame, in_tissue=True), tissue.track(frame, (first.u, first.v))
+    assert (inside.u, inside.v) == (want.u, want.v)
+    assert (inside.u, inside.v) != (free.track(frame, (first.u, first.v)).u, free.track(frame, (first.u, first.v)).v)

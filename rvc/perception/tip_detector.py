@@ -3,6 +3,13 @@
 The tip network is fully convolutional: it tracks the tip on a small crop
 around the last estimate, and re-acquires it on the whole frame when the
 confidence falls below ``reacquire_below`` (or there is no estimate yet).
+
+With the needle on and in the tissue (contact to hold) a second network of
+the same design may track it instead (``tissue_weights``): the tip-retreat
+puncture cue (:mod:`rvc.perception.tip_motion`) needs a tracker that loses
+the tip once it is inside the blood and falls back to where the needle enters
+the vein, and a network that sees the dimmed tip there (as a better-trained one
+does) blinds it (models/tip_net.md, run 11).
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ from rvc.perception.weights import load_weights
 from rvc.types import Frame, TipEstimate
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[2] / "models" / "tip_net.pt"
+DEFAULT_TISSUE_WEIGHTS = DEFAULT_WEIGHTS.with_name("tip_net_tissue.pt")  # the needle in the tissue (module docstring)
 
 
 class TipDetector:
@@ -28,28 +36,32 @@ class TipDetector:
     quantised with the ranges file beside the weights (:mod:`rvc.perception.int8`), about half
     the time of bfloat16, on the CPU only; otherwise the float network (``bf16``: see
     :func:`~rvc.perception.tip_net.for_inference`), in float32 on a GPU.  ``device``: see
-    :func:`rvc.perception.device.resolve_device` (default: a CUDA GPU if there is one)."""
+    :func:`rvc.perception.device.resolve_device` (default: a CUDA GPU if there is one).
+    ``tissue_weights``: the network that tracks the needle on and in the tissue (module docstring;
+    None: ``weights`` throughout), loaded and run as ``weights`` is."""
 
     def __init__(self, weights: Path | None = None, roi_px: int = 128, reacquire_below: float = 0.25,
-                 bf16: bool | None = None, int8: bool = False, device: str | torch.device | None = None):
+                 bf16: bool | None = None, int8: bool = False, device: str | torch.device | None = None,
+                 tissue_weights: Path | None = None):
         if roi_px % 32:
             raise ValueError(f"roi_px must be a multiple of 32, got {roi_px}")
         self.device = resolve_device(device)
         if int8 and self.device.type != "cpu":
             raise ValueError(f"the int8 tip network runs on the CPU only, not on {self.device}: drop int8 or use "
                              "device cpu")
-        weights = Path(weights or DEFAULT_WEIGHTS)
-        net = load_weights(TipNet(), weights)
-        if int8:
-            if not int8_supported():
-                raise RuntimeError("this PyTorch build has no x86 int8 kernels: run the tip network in float")
-            self.net, self.precision = quantized(net, ranges_path(weights)), "int8"
-        else:
-            self.net = for_inference(net, bf16, self.device)
-            self.precision = "bfloat16" if inference_bf16(bf16, self.device) else "float32"
+        if int8 and not int8_supported():
+            raise RuntimeError("this PyTorch build has no x86 int8 kernels: run the tip network in float")
+        self.precision = "int8" if int8 else "bfloat16" if inference_bf16(bf16, self.device) else "float32"
+        self.free_net = self._load(Path(weights or DEFAULT_WEIGHTS), int8, bf16)
+        self.tissue_net = self.free_net if tissue_weights is None else self._load(Path(tissue_weights), int8, bf16)
+        self.net = self.free_net
         self.roi_px = roi_px
         self.reacquire_below = reacquire_below
         self.last: TipEstimate | None = None
+
+    def _load(self, weights: Path, int8: bool, bf16: bool | None):
+        net = load_weights(TipNet(), weights)
+        return quantized(net, ranges_path(weights)) if int8 else for_inference(net, bf16, self.device)
 
     def reset(self) -> None:
         self.last = None
@@ -76,12 +88,14 @@ class TipDetector:
         self.last = TipEstimate(u, v, c, frame.t)
         return self.last
 
-    def detect(self, frame: Frame, exclude=()) -> TipEstimate:
+    def detect(self, frame: Frame, exclude=(), in_tissue: bool = False) -> TipEstimate:
         """Track near the last confident tip; re-acquire on the whole frame otherwise.  ``exclude``:
         image discs (u, v, radius) where the tip is not (static look-alikes,
-        :mod:`rvc.perception.decoy_watch`)."""
+        :mod:`rvc.perception.decoy_watch`); ``in_tissue``: the needle is on or in the tissue (the
+        tissue network tracks it, from the same last estimate)."""
         if frame.image.shape != (480, 640, 3) or frame.image.dtype != np.uint8:
             raise ValueError(f"expected a 480x640x3 uint8 frame, got {frame.image.shape} {frame.image.dtype}")
+        self.net = self.tissue_net if in_tissue else self.free_net
         if self.last is not None and self.last.confidence >= self.reacquire_below:
             est = self.track(frame, (self.last.u, self.last.v), exclude)
             if est.confidence >= self.reacquire_below:

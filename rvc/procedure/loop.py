@@ -48,6 +48,7 @@ MIN_RETINA_INLIERS = 12  # feature matches agreeing with the retina's motion bel
 # the whole image moving this far at the tip from one frame to the next is the microscope (bumped, zoomed), not
 # the eye: breathing moves it by 0.6 px a frame at most (60 um at 0.25 Hz, 175 px/mm)
 CAMERA_JUMP_PX = 4.0
+IN_TISSUE = (nav.Phase.CONTACT, nav.Phase.INSERT, nav.Phase.PUNCTURE, nav.Phase.HOLD)  # the tip detector's in_tissue
 JOG_MAX_M = 1e-3  # one manual jog step at most
 JOG_SPEED_MAX_M_S = 0.5e-3  # the alignment's speed
 
@@ -309,7 +310,8 @@ class ProcedureLoop:
         if idle and self._idle_tip is not None and frame.t - self._idle_tip.t < self.idle_detect_period_s:
             tip = self._idle_tip
         else:
-            tip = self.tip_detector.detect(frame, self.decoy_watch.excluded(self._retina_M))
+            tip = self.tip_detector.detect(frame, self.decoy_watch.excluded(self._retina_M),
+                                           in_tissue=self.state.phase in IN_TISSUE)
             self._idle_tip = tip if idle else None
         around = (self._last_tip.u, self._last_tip.v) if self._last_tip is not None else (tip.u, tip.v)
         self._cover = tip_cover(frame.image, around)

@@ -24,8 +24,9 @@ class OracleTipDetector:
         self.world, self.noise_px = world, noise_px
         self.rng = np.random.default_rng(seed)
 
-    def detect(self, frame: Frame, exclude=()) -> TipEstimate:
-        """The truth: ``exclude`` (static look-alikes) cannot mislead it."""
+    def detect(self, frame: Frame, exclude=(), in_tissue: bool = False) -> TipEstimate:
+        """The truth: ``exclude`` (static look-alikes) cannot mislead it, and it sees the tip in the
+        tissue as well as in free space."""
         u, v = self.world.truth_at(frame.t).tip_px + self.rng.normal(0, self.noise_px, 2) * (self.noise_px > 0)
         return TipEstimate(float(u), float(v), 1.0, frame.t)
 
