@@ -73,7 +73,13 @@ class ProcedureParams:
     eta_m: float = 40e-6  # lowering step along robot Z
     n_traj: int = 64  # trajectory waypoints
     gamma: float = 0.18  # NCC contact threshold
-    contact_slide_px: float = 2.5  # second contact cue: unexplained tip motion over the last 40 um of lowering
+    # second contact cue: unexplained tip motion over the last 40 um of lowering.  2.5 px until session 27; with
+    # tip network run 11 (less scatter) 2.0 px: replayed over the recordings of an eight-eye campaign it fires
+    # 42.5 um past the true contact (median) instead of 50; in closed loop (`rvc trials --eyes 8|4 --per-eye 6
+    # --jobs 2`, README session 27) eight eyes 41 / 48 against 39 / 48, contact overshoot 53.2 / 128.3 um against
+    # 57.3 / 159.7, paper protocol 18 / 24 both, 43.9 / 79.8 against 51.5 / 136.8; retries after an insertion
+    # cap in free space 11 against 5 of 72 trials, no contact declared before the true one in either
+    contact_slide_px: float = 2.0
     puncture_retreat_px: float = 4.0  # second puncture cue: the tip estimate falls this far back along the needle
     mpc: bool = True  # re-plan every cycle (and re-target the XY servo every frame)
     align_speed_m_s: float = 0.5e-3
