@@ -54,7 +54,6 @@ class TipDetector:
         self.precision = "int8" if int8 else "bfloat16" if inference_bf16(bf16, self.device) else "float32"
         self.free_net = self._load(Path(weights or DEFAULT_WEIGHTS), int8, bf16)
         self.tissue_net = self.free_net if tissue_weights is None else self._load(Path(tissue_weights), int8, bf16)
-        self.net = self.free_net
         self.roi_px = roi_px
         self.reacquire_below = reacquire_below
         self.last: TipEstimate | None = None
@@ -67,24 +66,25 @@ class TipDetector:
         self.last = None
 
     @torch.inference_mode()
-    def _run(self, image: np.ndarray, x0: int, y0: int, exclude=()) -> tuple[float, float, float]:
+    def _run(self, image: np.ndarray, x0: int, y0: int, exclude, in_tissue: bool) -> tuple[float, float, float]:
         local = [(u - x0, v - y0, r) for u, v, r in exclude]
-        d = decode(self.net(image_tensor(image, self.device)), exclude=local)[0]
+        net = self.tissue_net if in_tissue else self.free_net
+        d = decode(net(image_tensor(image, self.device)), exclude=local)[0]
         return d.u + x0, d.v + y0, d.confidence
 
-    def acquire(self, frame: Frame, exclude=()) -> TipEstimate:
-        """Search the whole frame."""
-        u, v, c = self._run(frame.image, 0, 0, exclude)
+    def acquire(self, frame: Frame, exclude=(), in_tissue: bool = False) -> TipEstimate:
+        """Search the whole frame (``in_tissue``: with the tissue network)."""
+        u, v, c = self._run(frame.image, 0, 0, exclude, in_tissue)
         self.last = TipEstimate(u, v, c, frame.t)
         return self.last
 
-    def track(self, frame: Frame, around: tuple[float, float], exclude=()) -> TipEstimate:
-        """Search a crop centred on ``around``."""
+    def track(self, frame: Frame, around: tuple[float, float], exclude=(), in_tissue: bool = False) -> TipEstimate:
+        """Search a crop centred on ``around`` (``in_tissue``: with the tissue network)."""
         h, w = frame.image.shape[:2]
         r = self.roi_px
         x0 = int(np.clip(round(around[0] - r / 2), 0, w - r))
         y0 = int(np.clip(round(around[1] - r / 2), 0, h - r))
-        u, v, c = self._run(frame.image[y0:y0 + r, x0:x0 + r], x0, y0, exclude)
+        u, v, c = self._run(frame.image[y0:y0 + r, x0:x0 + r], x0, y0, exclude, in_tissue)
         self.last = TipEstimate(u, v, c, frame.t)
         return self.last
 
@@ -95,9 +95,8 @@ class TipDetector:
         tissue network tracks it, from the same last estimate)."""
         if frame.image.shape != (480, 640, 3) or frame.image.dtype != np.uint8:
             raise ValueError(f"expected a 480x640x3 uint8 frame, got {frame.image.shape} {frame.image.dtype}")
-        self.net = self.tissue_net if in_tissue else self.free_net
         if self.last is not None and self.last.confidence >= self.reacquire_below:
-            est = self.track(frame, (self.last.u, self.last.v), exclude)
+            est = self.track(frame, (self.last.u, self.last.v), exclude, in_tissue)
             if est.confidence >= self.reacquire_below:
                 return est
-        return self.acquire(frame, exclude)
+        return self.acquire(frame, exclude, in_tissue)

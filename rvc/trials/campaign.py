@@ -47,8 +47,9 @@ def _check_protocol(protocol: str) -> None:
 
 def real_detectors(world: SimWorld, int8: bool = False, network_stops: bool = False, device: str | None = None):
     """The shipped perception: tip networks (free space, and on and in the tissue; ``int8``:
-    quantised, models/tip_net.md), NCC contact detector (tuned card), puncture network (``network_stops``: its fire ends the insertion; otherwise it advises);
-    the networks on ``device`` (:func:`rvc.perception.device.resolve_device`: a CUDA GPU if there is one)."""
+    quantised, models/tip_net.md), NCC contact detector (tuned card), puncture network
+    (``network_stops``: its fire ends the insertion; otherwise it advises); the networks on ``device``
+    (:func:`rvc.perception.device.resolve_device`: a CUDA GPU if there is one)."""
     from rvc.perception.contact import NccContactDetector
     from rvc.perception.puncture_detector import PunctureDetector
     from rvc.perception.tip_detector import DEFAULT_TISSUE_WEIGHTS, TipDetector
