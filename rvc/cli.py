@@ -131,13 +131,11 @@ def _bench_perception(frames, threads: int, device: str = "cpu") -> dict:
     from rvc.perception.weights import load_weights
     from rvc.types import Frame
 
-    from rvc.perception.int8 import int8_supported, ranges_path
-    from rvc.perception.tip_detector import DEFAULT_WEIGHTS as TIP_WEIGHTS
+    from rvc.perception.tip_detector import DEFAULT_WEIGHTS as TIP_WEIGHTS, int8_available
 
     torch.set_num_threads(threads)
-    tip = TipDetector(device=device)
-    on_cpu = tip.device.type == "cpu"
-    tip8 = TipDetector(int8=True) if on_cpu and int8_supported() and ranges_path(TIP_WEIGHTS).is_file() else None
+    tip = TipDetector(int8=False, device=device)
+    tip8 = TipDetector(int8=True) if int8_available(tip.device, [TIP_WEIGHTS]) else None
     card = json.loads(CONTACT_CARD.read_text()) if CONTACT_CARD.is_file() else {}
     ncc = NccContactDetector(card.get("gamma", 0.18), card.get("template_px", 48), card.get("roi_px", 128))
     shipped = PUNCTURE_WEIGHTS.is_file()
@@ -145,6 +143,9 @@ def _bench_perception(frames, threads: int, device: str = "cpu") -> dict:
         None, tip.device)
     ms = {"tip": [], "tip_int8": [], "ncc": [], "retina": [], "puncture": []}
     around, hidden = frames[0][1], None
+    for detector in (tip, tip8):  # as in a procedure: the whole first frame searched, then the tip tracked
+        if detector is not None:
+            detector.acquire(Frame(image=frames[0][0], t=0.0))
     ncc.start(frames[0][0], around)
     retina = RetinaMotion(frames[0][0])
     for k, (image, _) in enumerate(frames):
@@ -638,6 +639,16 @@ def _add_device(parser: argparse.ArgumentParser) -> None:
                         "one, else the CPU; the default), cpu, cuda or cuda:N")
 
 
+def _add_precision(parser: argparse.ArgumentParser) -> None:
+    """``--int8`` / ``--float``: the tip networks quantised or in float; neither: int8 where it can
+    run (rvc.perception.tip_detector.int8_available), float elsewhere."""
+    g = parser.add_mutually_exclusive_group()
+    g.add_argument("--int8", dest="int8", action="store_const", const=True, default=None,
+                   help="the tip networks quantised to int8 (the default on a CPU with the x86 int8 kernels)")
+    g.add_argument("--float", dest="int8", action="store_const", const=False,
+                   help="the tip networks in float (bfloat16 where the CPU has it, float32 on a GPU)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rvc", description="Autonomous retinal vein cannulation (simulated SHER bench)")
     sub = p.add_subparsers(dest="command", required=True)
@@ -707,7 +718,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="contact: lower at this speed (mm/s; default the procedure's lower_speed_m_s)")
     e.add_argument("--tracker-jitter", type=INDEX, default=None, metavar="SEED",
                    help="puncture --set: crops re-centred off the tip as the tracker's estimate scatters (seeded)")
-    e.add_argument("--int8", action="store_true", help="tip: the network quantised to int8 (rvc quantize)")
+    _add_precision(e)
     e.add_argument("--threads", type=COUNT, default=2)
     e.add_argument("--out", required=True, help="metrics JSON")
     _add_device(e)
@@ -746,7 +757,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="paper: before each trial the operator brings the needle near the target (the paper's "
                         "experiments); console: the needle starts where the console hands it over and each next "
                         "site is clicked from where the last one's retraction left it, every trial with MPC")
-    c.add_argument("--int8", action="store_true", help="the tip network quantised to int8 (faster; models/tip_net.md)")
+    _add_precision(c)
     c.add_argument("--network-stops", action="store_true",
                    help="the puncture network's fire ends the insertion, as in the paper (default: it advises; the "
                         "tip-retreat cue and the insertion cap end it)")
@@ -778,7 +789,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                                  "(taking control then needs the operator passcode)")
     o.add_argument("--passcode", default=None, help="operator passcode to take control (with --allow-remote it is "
                                                     "required: default a random one, printed)")
-    o.add_argument("--int8", action="store_true", help="the tip network quantised to int8 (faster; models/tip_net.md)")
+    _add_precision(o)
     o.add_argument("--feed-fps", type=float, default=30.0, help="most feed frames per second pushed to browsers "
                                                                "(lower it for slow browsers, e.g. software WebGL)")
     o.add_argument("--replay", default=None, help="replay a recording (a folder the console recorded, or "

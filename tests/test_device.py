@@ -71,7 +71,7 @@ def test_the_tip_detector_on_the_gpu_finds_what_it_finds_on_the_cpu(tmp_path):
     weights = tmp_path / "tip.pt"
     save_weights(TipNet(), weights)
     f = _frame()
-    cpu, gpu = TipDetector(weights, device="cpu", bf16=False), TipDetector(weights, device="cuda")
+    cpu, gpu = TipDetector(weights, device="cpu", bf16=False, int8=False), TipDetector(weights, device="cuda")
     assert gpu.device.type == "cuda" and gpu.precision == "float32"
     for run in (lambda d: d.acquire(f), lambda d: d.track(f, (320.0, 240.0))):
         a, b = run(cpu), run(gpu)

@@ -57,7 +57,7 @@ def test_bf16_tip_net_finds_the_same_tip():
     from rvc.sim.datasets import HELDOUT_SEEDS, tip_samples
     from rvc.types import Frame
 
-    f32, b16 = TipDetector(DEFAULT_WEIGHTS, bf16=False), TipDetector(DEFAULT_WEIGHTS, bf16=True)
+    f32, b16 = (TipDetector(DEFAULT_WEIGHTS, bf16=b, int8=False) for b in (False, True))
     assert (f32.precision, b16.precision) == ("float32", "bfloat16")
     for image, (u, v), _ in tip_samples(load_scenario(), 6, HELDOUT_SEEDS, start=5):
         a, b = (d.track(Frame(image, 0.0), (u + 7, v - 5)) for d in (f32, b16))
@@ -108,14 +108,17 @@ def test_int8_ranges_that_do_not_fit_or_are_damaged_are_clear_errors(tmp_path):
         quantized(net, tmp_path / "missing.int8.pt")
 
 
-def test_tip_detector_is_float_unless_asked_and_int8_needs_its_ranges(tmp_path):
+def test_tip_detector_is_int8_where_it_can_run_and_int8_needs_its_ranges(tmp_path):
     from rvc.perception.int8 import int8_supported
-    from rvc.perception.tip_detector import TipDetector
+    from rvc.perception.tip_detector import DEFAULT_TISSUE_WEIGHTS, DEFAULT_WEIGHTS, TipDetector, int8_available
     from rvc.perception.weights import WeightsError, save_weights
 
     weights = tmp_path / "tip.pt"
     save_weights(TipNet(), weights)
-    assert TipDetector(weights).precision in ("bfloat16", "float32")
+    assert TipDetector(weights).precision in ("bfloat16", "float32")  # no ranges file beside them: float
     if int8_supported():
         with pytest.raises(WeightsError, match="not found"):
             TipDetector(weights, int8=True)
+        assert TipDetector(tissue_weights=DEFAULT_TISSUE_WEIGHTS).precision == "int8"  # the shipped ones have theirs
+        assert TipDetector(int8=False).precision in ("bfloat16", "float32")
+    assert not int8_available(torch.device("cuda"), [DEFAULT_WEIGHTS])  # CPU kernels only

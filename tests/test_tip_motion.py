@@ -183,3 +183,25 @@ def test_estimates_that_jump_ahead_of_the_tip_stay_out_of_the_reference():
     assert not any(r.fired for r in _insert(TipRetreat(), 90, **spikes))
     with pytest.raises(ValueError, match="tip-retreat"):
         TipRetreat(ahead_px=0.0)
+
+
+def _insert_confidence(det, confidences):
+    """An insertion along AXIS with the estimate on the tip and the given confidence on each frame."""
+    xyz, out = np.array([0.0, 0.0, -1e-3]), []
+    for i, c in enumerate(confidences):
+        xyz = xyz + STEP
+        out.append(det.update(TipEstimate(320.0 + J[0, 0] * xyz[0], 240.0, c, i / 30), xyz, AXIS, J))
+    return out
+
+
+def test_the_tracker_losing_a_well_tracked_tip_is_the_puncture():
+    """The fading rule: the tip under the blood, the tracker's confidence collapses while its estimate
+    may stay on the tip (no retreat to see)."""
+    collapse = _insert_confidence(TipRetreat(), [0.85] * 40 + [0.3] * 10)
+    assert next(i for i, r in enumerate(collapse) if r.fired) == 41  # the second faded frame
+    assert not any(r.fired for r in _insert_confidence(TipRetreat(), [0.85] * 40 + [0.3] + [0.85] * 9))  # a dip
+    # a tip tracked doubtfully all along (below the floor): the same fall is no evidence
+    assert not any(r.fired for r in _insert_confidence(TipRetreat(), [0.6] * 40 + [0.2] * 10))
+    assert not any(r.fired for r in _insert_confidence(TipRetreat(), [0.85] * 40 + [0.5] * 10))  # not half
+    with pytest.raises(ValueError, match="tip-retreat"):
+        TipRetreat(faded_ratio=1.5)

@@ -29,38 +29,57 @@ DEFAULT_WEIGHTS = Path(__file__).resolve().parents[2] / "models" / "tip_net.pt"
 DEFAULT_TISSUE_WEIGHTS = DEFAULT_WEIGHTS.with_name("tip_net_tissue.pt")  # the needle in the tissue (module docstring)
 
 
+def int8_available(device: torch.device, weights) -> bool:
+    """Whether the int8 networks can run for ``weights``: on the CPU, with PyTorch's x86 int8
+    kernels, and a ranges file beside each (:func:`~rvc.perception.int8.ranges_path`).  In campaigns
+    on an AVX-512 machine the int8 networks did as well as bfloat16 (session 27: 60 / 72 against
+    59 / 72 over the paper protocol and eight eyes; held out 1.76 px against 1.74) in 0.4 of the time."""
+    return device.type == "cpu" and int8_supported() and all(ranges_path(Path(w)).is_file() for w in weights)
+
+
 class TipDetector:
     """``roi_px``: side of the tracking crop; 128 keeps the held-out tracking accuracy of 160 (median
     2.35 vs 2.27 px, p95 59 vs 66 px on 300 images tracked from guesses up to 40 px off) at 0.7 of
     its cost, which the 33 ms frame budget needs (issue 3, part 6).  ``int8``: run the network
-    quantised with the ranges file beside the weights (:mod:`rvc.perception.int8`), about half
-    the time of bfloat16, on the CPU only; otherwise the float network (``bf16``: see
-    :func:`~rvc.perception.tip_net.for_inference`), in float32 on a GPU.  ``device``: see
+    quantised with the ranges file beside the weights (:mod:`rvc.perception.int8`), 0.4 of the
+    time of bfloat16 (4.3 ms a crop against 11 on one core, session 28), on the CPU only; False: the
+    float network (``bf16``: see :func:`~rvc.perception.tip_net.for_inference`), in float32 on a GPU;
+    None (the default): int8 where it can run (:func:`int8_available`), float elsewhere.  ``device``: see
     :func:`rvc.perception.device.resolve_device` (default: a CUDA GPU if there is one).
     ``tissue_weights``: the network that tracks the needle on and in the tissue (module docstring;
     None: ``weights`` throughout), loaded and run as ``weights`` is."""
 
     def __init__(self, weights: Path | None = None, roi_px: int = 128, reacquire_below: float = 0.25,
-                 bf16: bool | None = None, int8: bool = False, device: str | torch.device | None = None,
+                 bf16: bool | None = None, int8: bool | None = None, device: str | torch.device | None = None,
                  tissue_weights: Path | None = None):
         if roi_px % 32:
             raise ValueError(f"roi_px must be a multiple of 32, got {roi_px}")
         self.device = resolve_device(device)
+        weights = Path(weights or DEFAULT_WEIGHTS)
+        if int8 is None:
+            int8 = int8_available(self.device, [weights] + ([] if tissue_weights is None else [Path(tissue_weights)]))
         if int8 and self.device.type != "cpu":
             raise ValueError(f"the int8 tip network runs on the CPU only, not on {self.device}: drop int8 or use "
                              "device cpu")
         if int8 and not int8_supported():
             raise RuntimeError("this PyTorch build has no x86 int8 kernels: run the tip network in float")
         self.precision = "int8" if int8 else "bfloat16" if inference_bf16(bf16, self.device) else "float32"
-        self.free_net = self._load(Path(weights or DEFAULT_WEIGHTS), int8, bf16)
-        self.tissue_net = self.free_net if tissue_weights is None else self._load(Path(tissue_weights), int8, bf16)
         self.roi_px = roi_px
+        self.free_net = self._load(weights, int8, bf16)
+        self.tissue_net = self.free_net if tissue_weights is None else self._load(Path(tissue_weights), int8, bf16)
         self.reacquire_below = reacquire_below
         self.last: TipEstimate | None = None
 
     def _load(self, weights: Path, int8: bool, bf16: bool | None):
         net = load_weights(TipNet(), weights)
-        return quantized(net, ranges_path(weights)) if int8 else for_inference(net, bf16, self.device)
+        if not int8:
+            return for_inference(net, bf16, self.device)
+        net = quantized(net, ranges_path(weights))
+        # the x86 engine keeps the convolution path of the first input shape it runs: first run on a whole
+        # frame (an acquisition), the network then tracked each crop in 10 ms instead of 4 (session 28)
+        with torch.inference_mode():
+            net(torch.zeros(1, 3, self.roi_px, self.roi_px).contiguous(memory_format=torch.channels_last))
+        return net
 
     def reset(self) -> None:
         self.last = None

@@ -17,7 +17,8 @@ tracker at camera rate and the encoders.
   inside the vein is dimmed and tinted: the tracker's estimate falls back along the
   needle to where it enters the vessel, 4-15 px behind the tip, within a frame or two,
   while the robot inserts at a fraction of a pixel per frame.  :class:`TipRetreat`
-  fires when the estimate stays that far behind where the robot's motion puts it.
+  fires when the estimate stays that far behind where the robot's motion puts it, or
+  when the tracker's confidence collapses where the tip goes under the blood.
   (A cue from the tip springing *forward* when the wall gives was tried and dropped:
   the tracker's scatter during the insertion, 3-5 px, is as large as the 1.5-4 px
   spring.)
@@ -119,20 +120,36 @@ class TipRetreat:
     before the far wall gave, no more early fires (8 px: 2 more, 3 more early; 7 px: 9 more early).
     The ahead rule (4 px), on 667 insertions of the campaigns out/trials_s40-s57 (sessions
     10-12): on 7 of the 120 insertions that never punctured it fires instead of 11, the same 498
-    of 547 punctures caught."""
+    of 547 punctures caught.
+
+    The fading rule (session 28): the tracker's confidence on the last ``faded_count`` frames below
+    ``faded_ratio`` of its median over the ``faded_window`` frames of the insertion before them, that
+    median ``faded_floor`` or more (a tip tracked well until then), after ``faded_min`` frames.  On
+    the 154 insertions of four campaigns (`rvc trials --eyes 4|8 --per-eye 6`, two codes) it fires
+    before the true puncture in none, earlier than the other rules in 23 of the 131 punctures (0.1 s,
+    median), and in 4 of the 5 whose far wall gave, before it did (the other rules: after the
+    near wall's puncture, but too late to stop short of the far one)."""
 
     def __init__(self, threshold_px: float = 4.0, k: int = 5, consecutive: int = 3, window: int = 4, gap: int = 1,
                  sustained_px: float = 2.5, sustained_count: int = 5, sustained_window: int = 8,
-                 anchored_px: float = 10.0, min_confidence: float = 0.1, ahead_px: float = 4.0):
+                 anchored_px: float = 10.0, min_confidence: float = 0.1, ahead_px: float = 4.0,
+                 faded_ratio: float = 0.5, faded_count: int = 2, faded_window: int = 30, faded_floor: float = 0.7,
+                 faded_min: int = 5):
         if (not 0 < sustained_px <= threshold_px <= anchored_px or k < 1 or not 1 <= consecutive <= window or gap < 0
-                or not 1 <= sustained_count <= sustained_window or not 0 <= min_confidence < 1 or ahead_px <= 0):
+                or not 1 <= sustained_count <= sustained_window or not 0 <= min_confidence < 1 or ahead_px <= 0
+                or not 0 < faded_ratio < 1 or faded_count < 1 or not 1 <= faded_min <= faded_window
+                or not 0 < faded_floor <= 1):
             raise ValueError(f"bad tip-retreat parameters: threshold_px={threshold_px}, k={k}, "
                              f"consecutive={consecutive}, window={window}, gap={gap}, sustained_px={sustained_px}, "
                              f"sustained_count={sustained_count}, sustained_window={sustained_window}, "
-                             f"anchored_px={anchored_px}, min_confidence={min_confidence}, ahead_px={ahead_px}")
+                             f"anchored_px={anchored_px}, min_confidence={min_confidence}, ahead_px={ahead_px}, "
+                             f"faded_ratio={faded_ratio}, faded_count={faded_count}, faded_window={faded_window}, "
+                             f"faded_floor={faded_floor}, faded_min={faded_min}")
         self.threshold_px, self.k, self.consecutive, self.window = threshold_px, k, consecutive, window
         self.sustained_px, self.sustained_count, self.sustained_window = sustained_px, sustained_count, sustained_window
         self.gap, self.anchored_px, self.min_confidence, self.ahead_px = gap, anchored_px, min_confidence, ahead_px
+        self.faded_ratio, self.faded_count, self.faded_window = faded_ratio, faded_count, faded_window
+        self.faded_floor, self.faded_min = faded_floor, faded_min
         self.reset()
 
     def reset(self, at_rest=()) -> None:
@@ -143,6 +160,7 @@ class TipRetreat:
         self._frames: deque = deque(maxlen=self.k + self.gap)  # (tip px, robot xyz) of confident frames
         self._readings: deque = deque(maxlen=max(self.window, self.sustained_window))  # the last retreats, px
         self._anchored: deque = deque(maxlen=self.window)  # the last retreats from where the insertion began, px
+        self._confidence: deque = deque(maxlen=self.faded_window + self.faded_count)  # the insertion's, every frame
         for px, xyz in list(at_rest)[-(self.k + self.gap):]:
             self._frames.append((np.asarray(px, float).copy(), np.asarray(xyz, float).copy()))
         self._anchor = list(self._frames)[-self.k:] if len(self._frames) >= 3 else []  # where the insertion began
@@ -151,11 +169,21 @@ class TipRetreat:
         last = list(self._readings)
         return (sum(r >= self.threshold_px for r in last[-self.window:]) >= self.consecutive
                 or sum(r >= self.sustained_px for r in last[-self.sustained_window:]) >= self.sustained_count
-                or sum(r >= self.anchored_px for r in self._anchored) >= self.consecutive)
+                or sum(r >= self.anchored_px for r in self._anchored) >= self.consecutive
+                or self._faded())
+
+    def _faded(self) -> bool:
+        """The fading rule of the class docstring."""
+        c = list(self._confidence)
+        if len(c) < self.faded_min + self.faded_count:
+            return False
+        before = float(np.median(c[:-self.faded_count]))
+        return before >= self.faded_floor and all(x < self.faded_ratio * before for x in c[-self.faded_count:])
 
     def update(self, tip: TipEstimate | None, tip_xyz, axis, J: np.ndarray) -> RetreatReading:
         """Add a frame: ``tip_xyz`` the kinematic tip and ``axis`` the tool axis (robot frame; the
         insertion moves the tip along +axis), ``J`` px per m of robot XY."""
+        self._confidence.append(0.0 if tip is None else float(tip.confidence))
         if tip is None or tip.confidence < self.min_confidence:
             return RetreatReading(None, self._fired())
         frame = (np.array([tip.u, tip.v]), np.asarray(tip_xyz, float).copy())

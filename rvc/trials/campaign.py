@@ -45,9 +45,10 @@ def _check_protocol(protocol: str) -> None:
         raise ValueError(f"unknown protocol {protocol!r}; expected one of {', '.join(PROTOCOLS)}")
 
 
-def real_detectors(world: SimWorld, int8: bool = False, network_stops: bool = False, device: str | None = None):
+def real_detectors(world: SimWorld, int8: bool | None = None, network_stops: bool = False,
+                   device: str | None = None):
     """The shipped perception: tip networks (free space, and on and in the tissue; ``int8``:
-    quantised, models/tip_net.md), NCC contact detector (tuned card), puncture network
+    quantised, models/tip_net.md; None: where it can run), NCC contact detector (tuned card), puncture network
     (``network_stops``: its fire ends the insertion; otherwise it advises); the networks on ``device``
     (:func:`rvc.perception.device.resolve_device`: a CUDA GPU if there is one)."""
     from rvc.perception.contact import NccContactDetector
@@ -232,7 +233,6 @@ def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int,
         loop.run(advance, world.clock.now, lambda lp: lp.state.phase in done, 1.0)
     loop.run(advance, world.clock.now, lambda lp: False, 0.3)  # let the stop settle: the overshoot is measured at rest
     rec.close()
-    wall = time.perf_counter() - wall0
     g = world.truth()
     final_kin = world.tip_pose.translation.copy()
     st = loop.state
@@ -249,6 +249,7 @@ def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int,
         "trial": index,
         "eye_seed": world.scenario.seed,
         "mpc": loop.params.mpc,
+        "tip_precision": getattr(loop.tip_detector, "precision", None),  # int8, bfloat16, float32 (None: an oracle)
         "outcome": "timeout" if timed_out else st.phase.value,
         "message": f"not finished within {TRIAL_LIMIT_S:.0f} s: stopped" if timed_out else st.message,
         "goal_px": [float(goal_px[0]), float(goal_px[1])],
@@ -265,8 +266,6 @@ def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int,
         "damage": list(g.damage[damage_before:]),
         "tip_speed_max_mm_s": rec.speed_max * 1e3,
         "motion_after_stop_um": rec.after_stop_max * 1e6,
-        "wall_s": wall,
-        "sim_s": world.clock.now() - t_start,
         "events": [[round(t - t_start, 4), e, m] for t, e, m in loop.events],
     }
     result["success"] = bool(st.phase is Phase.HOLD and g.phase == "lumen" and not result["double_puncture"]
@@ -281,6 +280,8 @@ def run_trial(world: SimWorld, loop: ProcedureLoop, goal_px, index: int,
     if loop.state.phase is not Phase.IDLE:
         loop.request("reset")
         loop.run(advance, world.clock.now, lambda lp: True, 0.1)
+    # the real-time factor's seconds: the procedure loop's, from Start to the end of the withdrawal
+    result["sim_s"], result["wall_s"] = world.clock.now() - t_start, time.perf_counter() - wall0
     return result
 
 
@@ -391,6 +392,7 @@ def summarize(trials: list[dict], wall_s: float) -> dict:
         "puncture_overshoot_dz_um": _stats(dz),
         "failures": dict(Counter(c for c in map(failure_cause, trials) if c is not None).most_common()),
         "mode": trials[0].get("mode", "autonomous") if trials else "autonomous",
+        "tip_precision": trials[0].get("tip_precision") if trials else None,
         "protocol": trials[0].get("protocol", "paper") if trials else "paper",
         "realtime_factor": sim_s / wall_s if wall_s > 0 else None,
         "wall_s": wall_s,
@@ -429,10 +431,10 @@ def _print_trial(r: dict) -> None:
 
 
 def run_campaign(scenario: Scenario, eyes: int, per_eye: int, mpc: str, jobs: int, out: Path,
-                 mode: str = "autonomous", int8: bool = False, network_stops: bool = False,
+                 mode: str = "autonomous", int8: bool | None = None, network_stops: bool = False,
                  device: str | None = None, protocol: str = "paper") -> dict:
     """``mpc``: ``paper`` (first half without MPC), ``all`` or ``none``; ``mode``: autonomous, assisted, freehand;
-    ``int8``: the tip network quantised; ``network_stops``: the puncture network's fire ends insertions;
+    ``int8``: the tip networks quantised (None: where they can run); ``network_stops``: the puncture network's fire ends insertions;
     ``device``: where the networks run (:func:`rvc.perception.device.resolve_device`); ``protocol``: how
     each trial starts (:func:`run_eye`)."""
     _check_protocol(protocol)

@@ -164,7 +164,9 @@ def write_report(folder: Path) -> Path:
              f"{summary['n_success']} of {summary['n_trials']} succeeded (tip in the lumen at the hold, no double "
              f"puncture, placement within 30 um); {summary['aborted']} ended otherwise; "
              f"{_count(summary['double_punctures'], 'double puncture')}; {summary.get('damage', 0)} with damage. "
-             f"Simulated {summary['realtime_factor']:.2f} x real time. Every figure is from the simulator's ground truth.",
+             f"Simulated {summary['realtime_factor']:.2f} x real time"
+             f"{', the tip networks in ' + summary['tip_precision'] if summary.get('tip_precision') else ''}. "
+             "Every figure is from the simulator's ground truth.",
              "", "| metric | ours | paper |", "| --- | --- | --- |"]
     for label, key in ROWS:
         lines.append(f"| {label} | {fmt_stats(summary.get(key))} | {PAPER.get(key, '-')} |")
