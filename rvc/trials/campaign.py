@@ -434,9 +434,9 @@ def run_campaign(scenario: Scenario, eyes: int, per_eye: int, mpc: str, jobs: in
                  mode: str = "autonomous", int8: bool | None = None, network_stops: bool = False,
                  device: str | None = None, protocol: str = "paper") -> dict:
     """``mpc``: ``paper`` (first half without MPC), ``all`` or ``none``; ``mode``: autonomous, assisted, freehand;
-    ``int8``: the tip networks quantised (None: where they can run); ``network_stops``: the puncture network's fire ends insertions;
-    ``device``: where the networks run (:func:`rvc.perception.device.resolve_device`); ``protocol``: how
-    each trial starts (:func:`run_eye`)."""
+    ``int8``: the tip networks quantised (None: where they can run); ``network_stops``: the puncture
+    network's fire ends insertions; ``device``: where the networks run
+    (:func:`rvc.perception.device.resolve_device`); ``protocol``: how each trial starts (:func:`run_eye`)."""
     _check_protocol(protocol)
     n = eyes * per_eye
     mpc_from = {"paper": n // 2, "all": 0, "none": n}[mpc]
