@@ -159,6 +159,19 @@ def test_a_backward_drift_is_realigned_in_place_and_never_taken_for_contact():
         assert s.phase is Phase.LOWER
 
 
+def test_a_backward_drift_with_the_needles_look_changed_is_the_tenting_wall_contact():
+    s, _ = lowering()
+    below = P.backward_drift_min_drop - 0.005
+    s, cmds = run(s, [obs(0.4 + 0.1 * j, px=(317.0, 240.0), xyz=(0, 0, 0.96e-3), ncc_drop=below) for j in range(3)])
+    assert s.phase is Phase.ALIGN and s.event == "drift"  # the look barely changed: a drift, re-aligned
+    s, _ = run(s, [obs(0.7 + 0.02 * j, xyz=(0, 0, 0.96e-3)) for j in range(3)])
+    assert s.phase is Phase.LOWER
+    s, c = run(s, [obs(0.8 + 0.1 * j, px=(317.0, 240.0), xyz=(0, 0, 0.95e-3), ncc_drop=P.backward_drift_min_drop)
+                   for j in range(3)])
+    assert s.phase is Phase.CONTACT and c[-1].motion == "stop" and "fell back" in s.message
+    np.testing.assert_allclose(s.contact_xyz, [0, 0, 0.95e-3])
+
+
 def test_contact_stops_then_inserts_along_the_needle_axis():
     s, _ = lowering()
     s, c = nav.step(s, obs(0.5, contact=True, motion_done=False, xyz=(0, 0, 0.98e-3)), P)

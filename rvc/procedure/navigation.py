@@ -69,6 +69,11 @@ class ProcedureParams:
     # 8 frames, the 223 on tissue 0.040; at 0.02, 203 of those 223 and 5 of the 22 pass.  Below it the
     # lowering goes on until a cue fires with the tissue behind it
     redrift_min_drop: float = 0.02
+    # a backward drift (the estimate fallen back along the needle) is the tenting wall pulling the tip back
+    # once the needle's look has changed this much: in the lowerings of six campaigns (session 29) 11 of the 13
+    # backward drifts with the tip on the tissue had an NCC drop of 0.025-0.065, the 4 in free space 0.013-0.021;
+    # re-aligned in XY there, the pressed tip was dragged to and fro for seconds, 84 um past the contact (mean)
+    backward_drift_min_drop: float = 0.025
     beta: float = 0.5  # Broyden step size
     eta_m: float = 40e-6  # lowering step along robot Z
     n_traj: int = 64  # trajectory waypoints
@@ -504,7 +509,9 @@ def _lower(state: NavState, obs: Observation, params: ProcedureParams):
         return state, Command()
     off = median - current_goal(state, obs)
     if np.linalg.norm(off) > params.drift_px:
-        if float(off @ _needle_heading_px(state, obs)) < 0:  # backward: not the pressed tip's slide
+        if float(off @ _needle_heading_px(state, obs)) < 0:  # backward: not the pressed tip's slide ...
+            if (obs.ncc_drop or 0.0) >= params.backward_drift_min_drop:  # ... but the tenting wall's pull
+                return _contact_found(state, obs, "the tip fell back along the needle as its look changed")
             state = _enter(state, Phase.ALIGN, obs.t, "drift", servo=restart_reference(state.servo))
             return _servo_move(state, obs, median, params)
         z = float(obs.tip_xyz[2])
