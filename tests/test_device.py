@@ -40,6 +40,18 @@ def test_a_gpu_that_is_not_there_and_unknown_names_are_clear_errors(monkeypatch)
             resolve_device(bad)
 
 
+def test_a_campaign_process_limits_both_thread_pools():
+    import cv2
+
+    before = torch.get_num_threads(), cv2.getNumThreads()
+    try:
+        dev.limit_threads(1)
+        assert (torch.get_num_threads(), cv2.getNumThreads()) == (1, 1)
+    finally:
+        torch.set_num_threads(before[0])
+        cv2.setNumThreads(before[1])
+
+
 def test_the_int8_tip_network_is_refused_off_the_cpu(tmp_path, monkeypatch):
     from rvc.perception import tip_detector
 

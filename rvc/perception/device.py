@@ -41,3 +41,15 @@ def describe(device: torch.device) -> str:
         return device.type
     index = torch.cuda.current_device() if device.index is None else device.index
     return f"cuda:{index} ({torch.cuda.get_device_name(index)})"
+
+
+def limit_threads(n: int) -> None:
+    """At most ``n`` threads for PyTorch and for OpenCV in this process: campaign processes that share
+    the cores (``--jobs``) would otherwise each start a pool as wide as the machine (session 29: with
+    OpenCV's pool at one thread a two-eye campaign ran 4.7 % faster, median of four pairs, outcomes
+    bit-identical)."""
+    import cv2
+
+    torch.set_num_threads(n)
+    cv2.setNumThreads(n)
+

@@ -413,9 +413,9 @@ def write_campaign(trials: list[dict], summary: dict, out: Path) -> None:
 
 def _eye_job(args):
     scenario, eye, per_eye, mpc_from, threads, mode, video_dir, int8, network_stops, device, protocol = args
-    import torch
+    from rvc.perception.device import limit_threads
 
-    torch.set_num_threads(threads)
+    limit_threads(threads)
     return run_eye(scenario, eye, per_eye, mpc_from,
                    functools.partial(real_detectors, int8=int8, network_stops=network_stops, device=device),
                    progress=_print_trial, mode=mode, video_dir=video_dir, protocol=protocol)

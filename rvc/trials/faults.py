@@ -168,9 +168,9 @@ def summarize_faults(runs: list[dict]) -> dict:
 
 def _fault_job(args) -> dict:
     scenario, kind, phase, seed, detectors = args
-    import torch
+    from rvc.perception.device import limit_threads
 
-    torch.set_num_threads(1)
+    limit_threads(1)
     return run_fault(scenario, kind, phase, seed, detectors)
 
 
