@@ -209,3 +209,32 @@ def test_a_fresh_plan_whose_warm_start_stalls_is_solved_again_from_the_cold_gues
             loop._plan_to(goal, 2.6, world.clock.now())
             assert loop.plan.success and np.allclose(loop.plan.p[-1], goal, atol=1e-7)
         assert opt.calls == [True, False]
+
+
+def test_a_realignment_during_the_lowering_restarts_the_tip_slide_cue(monkeypatch):
+    """Frames from before a re-alignment would read its correction of the drift as the tip's slide."""
+    import dataclasses
+
+    from rvc.procedure import loop as loop_module
+    from rvc.procedure.navigation import Command, Phase
+    from rvc.procedure.loop import ProcedureLoop
+    from rvc.sim.world import SimWorld
+    from rvc.types import TipEstimate
+
+    world = SimWorld(load_scenario())
+    loop = ProcedureLoop(world.robot, world.camera, *oracle_detectors(world), kin=world.kin)
+    for k in range(3):
+        loop.slide_detector.update(TipEstimate(300.0, 200.0, 0.9, 0.0), [0, 0, -k * 1e-5], np.eye(2), k * 1e-5)
+    assert len(loop.slide_detector._frames) == 3
+
+    def step(state, obs, params, event="drift"):
+        return dataclasses.replace(state, phase=Phase.ALIGN, event=event), Command()
+
+    monkeypatch.setattr(loop_module.nav, "step", step)
+    world.step(0.05)
+    loop.frame_cycle()
+    assert len(loop.slide_detector._frames) == 3  # another event keeps them
+    monkeypatch.setattr(loop_module.nav, "step", lambda s, o, p: step(s, o, p, "realigned"))
+    world.step(0.05)
+    loop.frame_cycle()
+    assert len(loop.slide_detector._frames) == 0

@@ -360,6 +360,13 @@ class ProcedureLoop:
             focus_change=None if self._focus is None else self._focus.change,
             eye_moved=bool(self._focus is not None and self._focus.fired), decoy_px=decoy)
         self.state, cmd = nav.step(self.state, obs, p)
+        if self.state.event == "realigned":
+            # the re-alignment moved the robot to undo a drift the robot did not make (the pressed tip's slide,
+            # the tenting wall's pull): against frames from before it that correction reads as the tip sliding
+            # back, and the slide cue fired on the re-lowering's first frames, up to 80 um above the tissue (session
+            # 29: 10 of the 13 fires within 0.1 s of a re-alignment in four campaigns were in free space; the
+            # console's e2e run with the networks: two insertion caps)
+            self.slide_detector.reset()
         self._solve_ms = None
         try:
             self._act(cmd, frame, crop_px, js.t)
