@@ -166,6 +166,19 @@ def test_same_inputs_same_bytes_other_seed_or_time_differs(noisy, eye):
     assert not np.array_equal(a, later)  # sensor noise and the light move frame to frame
 
 
+def test_a_process_held_to_one_thread_codes_the_same_frame_in_line(noisy, eye):
+    cam = _camera(eye, CFG)
+    scene = _scene(cam.center_w + [20e-6, 0, 0.2e-3])
+    threads = cv2.getNumThreads()
+    try:
+        cv2.setNumThreads(2)
+        pooled = noisy.render(scene, cam)
+        cv2.setNumThreads(1)  # rvc.perception.device.limit_threads in a campaign's processes
+        assert np.array_equal(noisy.render(scene, cam), pooled)
+    finally:
+        cv2.setNumThreads(threads)
+
+
 def test_texture_is_deterministic_and_vessels_are_red_and_darker(clean, eye):
     t1 = paint_retina(eye, seed=3)  # as the renderer painted it
     assert np.array_equal(t1.rgb, clean.tex.rgb) and t1.rgb.dtype == np.uint8 and t1.height.dtype == np.float32

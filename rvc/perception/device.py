@@ -47,7 +47,8 @@ def limit_threads(n: int) -> None:
     """At most ``n`` threads for PyTorch and for OpenCV in this process: campaign processes that share
     the cores (``--jobs``) would otherwise each start a pool as wide as the machine (session 29: with
     OpenCV's pool at one thread a two-eye campaign ran 4.7 % faster, median of four pairs, outcomes
-    bit-identical)."""
+    bit-identical; the microscope's codec then codes both halves of a frame in line, not in a thread of
+    its own: 6 % less wall time over four more pairs, frames bit-identical)."""
     import cv2
 
     torch.set_num_threads(n)

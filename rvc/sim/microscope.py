@@ -704,6 +704,10 @@ class MicroscopeRenderer:
             img = cv2.add(frame[r0:r1], self._noise[oy + r0:oy + r1], dtype=cv2.CV_8U)
             out[r0:r1] = cv2.imdecode(cv2.imencode(".jpg", img, quality)[1], cv2.IMREAD_COLOR_RGB)
 
+        if cv2.getNumThreads() <= 1:  # a process held to one core (rvc.perception.device.limit_threads)
+            code(0, CODEC_SEAM)
+            code(CODEC_SEAM, HEIGHT)
+            return out
         top = _codec_pool().submit(code, 0, CODEC_SEAM)
         code(CODEC_SEAM, HEIGHT)
         top.result()
