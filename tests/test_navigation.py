@@ -172,6 +172,15 @@ def test_a_backward_drift_with_the_needles_look_changed_is_the_tenting_wall_cont
     np.testing.assert_allclose(s.contact_xyz, [0, 0, 0.95e-3])
 
 
+def test_every_lowering_from_an_alignment_restarts_the_tip_slide_cue():
+    s, c = lowering()
+    assert c.start_contact and c.restart_slide
+    s, _ = run(s, [obs(0.4 + 0.1 * j, px=(317.0, 240.0), xyz=(0, 0, 0.96e-3)) for j in range(3)])
+    assert s.phase is Phase.ALIGN and s.event == "drift"
+    s, c = run(s, [obs(0.7 + 0.02 * j, xyz=(0, 0, 0.96e-3)) for j in range(3)])
+    assert s.phase is Phase.LOWER and s.event == "realigned" and c[-1].restart_slide and not c[-1].start_contact
+
+
 def test_contact_stops_then_inserts_along_the_needle_axis():
     s, _ = lowering()
     s, c = nav.step(s, obs(0.5, contact=True, motion_done=False, xyz=(0, 0, 0.98e-3)), P)

@@ -228,7 +228,7 @@ def test_a_realignment_during_the_lowering_restarts_the_tip_slide_cue(monkeypatc
     assert len(loop.slide_detector._frames) == 3
 
     def step(state, obs, params, event="drift"):
-        return dataclasses.replace(state, phase=Phase.ALIGN, event=event), Command()
+        return dataclasses.replace(state, phase=Phase.ALIGN, event=event), Command(restart_slide=event == "realigned")
 
     monkeypatch.setattr(loop_module.nav, "step", step)
     world.step(0.05)

@@ -360,13 +360,6 @@ class ProcedureLoop:
             focus_change=None if self._focus is None else self._focus.change,
             eye_moved=bool(self._focus is not None and self._focus.fired), decoy_px=decoy)
         self.state, cmd = nav.step(self.state, obs, p)
-        if self.state.event == "realigned":
-            # the re-alignment moved the robot to undo a drift the robot did not make (the pressed tip's slide,
-            # the tenting wall's pull): against frames from before it that correction reads as the tip sliding
-            # back, and the slide cue fired on the re-lowering's first frames, up to 80 um above the tissue (session
-            # 29: 10 of the 13 fires within 0.1 s of a re-alignment in four campaigns were in free space; the
-            # console's e2e run with the networks: two insertion caps)
-            self.slide_detector.reset()
         self._solve_ms = None
         try:
             self._act(cmd, frame, crop_px, js.t)
@@ -428,6 +421,9 @@ class ProcedureLoop:
     def _act(self, cmd: nav.Command, frame, crop_px, t_now: float) -> None:
         if cmd.start_contact:
             self.contact_detector.start(frame.image, crop_px)
+        if cmd.restart_slide:
+            # restarted at a re-alignment too (session 29: 10 of the 13 slide fires within 0.1 s of one, in four
+            # campaigns, came in free space, up to 80 um above the tissue; the console's e2e run: two caps)
             self.slide_detector.reset()
         if cmd.start_puncture:
             self.puncture_detector.reset(self.params.insert_speed_m_s)

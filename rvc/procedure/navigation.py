@@ -203,6 +203,9 @@ class Command:
     waypoint: np.ndarray | None = None
     speed_m_s: float = 0.0
     start_contact: bool = False  # take the NCC template now (lowering starts)
+    # restart the tip-slide cue's frames (every lowering from an alignment: after a re-alignment, frames from
+    # before it would read its correction of the drift, a motion the robot did not make, as the tip sliding)
+    restart_slide: bool = False
     start_puncture: bool = False  # arm the puncture detector (insertion starts)
 
 
@@ -425,7 +428,7 @@ def _align(state: NavState, obs: Observation, params: ProcedureParams):
         state = _enter(state, Phase.LOWER, obs.t, "aligned" if start_contact else "realigned",
                        contact_armed=True, lower_start_z=z0, servo=restart_reference(state.servo), rearm=False)
         return _move(state, obs.tip_xyz - np.array([0, 0, params.eta_m]), params.lower_speed_m_s,
-                     start_contact=start_contact)
+                     start_contact=start_contact, restart_slide=True)
     return _servo_move(_damped(state, goal - median, params), obs, median, params)
 
 
