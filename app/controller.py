@@ -176,10 +176,22 @@ class Controller(SnapshotThread):
 
     # Operator actions (the three clicks and the stops).
     def set_goal(self, u: float, v: float) -> None:
-        self.call(lambda lp: lp.set_goal((u, v)))
+        self._set_up(lambda lp: lp.set_goal((u, v)))
 
     def set_rcm(self) -> np.ndarray:
-        return self.call(lambda lp: lp.set_rcm(None))
+        return self._set_up(lambda lp: lp.set_rcm(None))
+
+    def _set_up(self, fn: Callable[[ProcedureLoop], object]):
+        """A set-up click (goal, RCM point) in the controller thread, published at once rather than
+        with the next camera frame's snapshot: the click's readout then waits for no frame (issue 5:
+        a click shown within 100 ms; the page's refresh right after the click read the old snapshot,
+        and the goal appeared only with the next periodic refresh)."""
+        def run(lp: ProcedureLoop):
+            out = fn(lp)
+            if self._snapshot.record is not None:
+                self._publish(self._snapshot.record)
+            return out
+        return self.call(run)
 
     def request(self, name: str) -> None:
         self.call(lambda lp: lp.request(name))

@@ -43,7 +43,9 @@ def test_controller_three_clicks_estop_and_reset(tmp_path):
 
         _, goal = ctrl.call(lambda lp: simulated_click(ctrl.world, np.random.default_rng(3)))
         ctrl.set_goal(*goal)
+        assert ctrl.snapshot().goal_px == pytest.approx(tuple(goal))  # published with the click, not the next frame
         rcm = ctrl.set_rcm()
+        assert ctrl.snapshot().rcm_m == pytest.approx(rcm) and ctrl.snapshot().phase is Phase.READY
         s = wait_for(ctrl, lambda s: s.phase is Phase.READY, 10, "ready")
         assert s.goal_px == pytest.approx(tuple(goal)) and s.rcm_m == pytest.approx(rcm)
 

@@ -115,15 +115,20 @@ def _open(browser, console, feed_times: list | None = None):
     return page, client
 
 
-def _click_pixel(page, client, pixel) -> None:
-    """Click where this browser shows image pixel ``pixel`` of the feed."""
+def _click_pixel(page, client, pixel) -> float:
+    """Click where this browser shows image pixel ``pixel`` of the feed; returns perf_counter() at the press."""
     from app.geometry import scene_to_screen
     from app.server import FEED
 
     cam = client.camera
     sx, sy = scene_to_screen(FEED.pixel_to_scene(*pixel), cam.position, cam.wxyz, cam.fov, cam.aspect)
     canvas = page.evaluate(LARGEST_CANVAS)
-    page.mouse.click(canvas["x"] + sx * canvas["width"], canvas["y"] + sy * canvas["height"])
+    x, y = canvas["x"] + sx * canvas["width"], canvas["y"] + sy * canvas["height"]
+    page.mouse.move(x, y)  # as a hand does: onto the vein, then the press (the page's hover outline is drawn first)
+    page.wait_for_timeout(300)
+    pressed = time.perf_counter()
+    page.mouse.click(x, y)
+    return pressed
 
 
 def _goal(console):
@@ -155,8 +160,7 @@ def test_three_clicks_to_hold_in_chromium(console, browser):
     # Click 1: a vein point near the needle, from the world's truth, clicked where the browser shows it.
     goal = _goal(console)
     page.evaluate(CLICK_WATCH)
-    t_click = time.perf_counter()
-    _click_pixel(page, client, goal)
+    t_click = _click_pixel(page, client, goal)
     _wait(page, lambda: _text(page, "#rvc-goal") != "-", 10, "the goal readout", step_ms=5)
     click_ms = (time.perf_counter() - t_click) * 1e3
     click_in_ms = (console.click_at - t_click) * 1e3
