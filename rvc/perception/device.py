@@ -53,4 +53,3 @@ def limit_threads(n: int) -> None:
 
     torch.set_num_threads(n)
     cv2.setNumThreads(n)
-
