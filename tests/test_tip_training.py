@@ -7,7 +7,7 @@ import torch
 from rvc.perception.tip_detector import TipDetector
 from rvc.perception.tip_net import TipNet
 from rvc.perception.tip_train import CROP, augment
-from rvc.perception.weights import WeightsError, load_weights, save_weights
+from rvc.perception.weights import SHARED_NETWORKS, WeightsError, load_weights, save_weights, shared_network
 from rvc.types import Frame
 
 
@@ -44,6 +44,28 @@ def test_weights_round_trip_and_bad_files(tmp_path):
     torch.save({"w": torch.zeros(3)}, bad)
     with pytest.raises(WeightsError, match="does not fit"):
         load_weights(TipNet(), bad)
+
+
+def test_detectors_share_a_network_until_its_file_changes(tmp_path):
+    torch.manual_seed(0)
+    path = tmp_path / "tip.pt"
+    save_weights(TipNet(), path)
+    a, b = TipDetector(path, roi_px=64), TipDetector(path, roi_px=64)
+    assert a.free_net is b.free_net  # built once per process
+    assert TipDetector(path, roi_px=96).free_net is not a.free_net  # other options: its own
+    save_weights(TipNet(), path)  # retrained: loaded again
+    c = TipDetector(path, roi_px=64)
+    assert c.free_net is not a.free_net
+    with torch.no_grad():
+        x = torch.rand(1, 3, 64, 64)
+        assert not torch.allclose(c.free_net(x), a.free_net(x))
+    with pytest.raises(WeightsError, match="not found"):  # a missing file is still said to be missing
+        TipDetector(tmp_path / "missing.pt", int8=False)
+    built = []
+    for k in range(SHARED_NETWORKS + 1):
+        shared_network([path], ("test", k), lambda: built.append(1) or TipNet())
+    shared_network([path], ("test", 0), lambda: built.append(1) or TipNet())  # the oldest was let go
+    assert len(built) == SHARED_NETWORKS + 2
 
 
 def test_pickled_code_is_refused(tmp_path):

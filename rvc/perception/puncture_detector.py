@@ -28,7 +28,7 @@ import torch
 from rvc.perception.device import resolve_device
 from rvc.perception.puncture_net import NETWORK_HZ, PunctureNet, crop_around
 from rvc.perception.tip_net import image_tensor
-from rvc.perception.weights import load_weights
+from rvc.perception.weights import load_weights, shared_network
 from rvc.types import Frame
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[2] / "models" / "puncture_net.pt"
@@ -68,7 +68,9 @@ class PunctureDetector:
         if consecutive < 1:
             raise ValueError(f"consecutive must be >= 1, got {consecutive!r}")
         self.device = resolve_device(device)
-        self.net = load_weights(PunctureNet(), weights or DEFAULT_WEIGHTS).for_inference(bf16, self.device)
+        weights = Path(weights or DEFAULT_WEIGHTS)
+        self.net = shared_network([weights], ("puncture", bf16, str(self.device)),
+                                  lambda: load_weights(PunctureNet(), weights).for_inference(bf16, self.device))
         self.threshold, self.consecutive, self.stops_insertion = threshold, consecutive, bool(stops_insertion)
         self.reset()
 

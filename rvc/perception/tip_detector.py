@@ -22,7 +22,7 @@ import torch
 from rvc.perception.device import resolve_device
 from rvc.perception.int8 import int8_supported, quantized, ranges_path
 from rvc.perception.tip_net import TipNet, decode, for_inference, image_tensor, inference_bf16
-from rvc.perception.weights import load_weights
+from rvc.perception.weights import load_weights, shared_network
 from rvc.types import Frame, TipEstimate
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[2] / "models" / "tip_net.pt"
@@ -71,6 +71,12 @@ class TipDetector:
         self.last: TipEstimate | None = None
 
     def _load(self, weights: Path, int8: bool, bf16: bool | None):
+        """The network for ``weights``, shared with the other detectors of this process that run it alike."""
+        files = [weights, ranges_path(weights)] if int8 else [weights]
+        return shared_network(files, ("tip", int8, bf16, str(self.device), self.roi_px),
+                              lambda: self._build(weights, int8, bf16))
+
+    def _build(self, weights: Path, int8: bool, bf16: bool | None):
         net = load_weights(TipNet(), weights)
         if not int8:
             return for_inference(net, bf16, self.device)

@@ -4,10 +4,17 @@ that names the file and what is wrong with it."""
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
+from collections.abc import Callable, Hashable, Sequence
 from pathlib import Path
 
 import torch
 from torch import nn
+
+SHARED_NETWORKS = 8  # loaded inference networks kept per process (:func:`shared_network`)
+_shared: OrderedDict[tuple, nn.Module] = OrderedDict()
+_shared_lock = threading.Lock()
 
 
 class WeightsError(RuntimeError):
@@ -61,3 +68,24 @@ def load_weights(net: nn.Module, path: Path) -> nn.Module:
             raise WeightsError(f"weights file {path}: tensor {k} has the wrong shape")
     net.load_state_dict({k: v.to(ref[k].dtype) for k, v in state.items()})
     return net.eval()
+
+
+def shared_network(files: Sequence[Path], options: Hashable, build: Callable[[], nn.Module]) -> nn.Module:
+    """The inference network ``build()`` makes from ``files`` with ``options``, built once per process
+    and shared by every detector that asks for the same (the networks only run in inference mode and
+    hold no state between calls).  A file rewritten since (retrained, recalibrated) is built again; a
+    missing one goes to ``build``, which says so.  A campaign process built the tip networks afresh for
+    each eye, 1.3-1.7 s each time (session 31)."""
+    try:
+        key = (tuple((str(Path(f).resolve()), (st := Path(f).stat()).st_ino, st.st_size, st.st_mtime_ns) for f in files),
+               options)
+    except OSError:
+        return build()
+    with _shared_lock:
+        if key in _shared:
+            _shared.move_to_end(key)
+            return _shared[key]
+        net = _shared[key] = build()
+        while len(_shared) > SHARED_NETWORKS:
+            _shared.popitem(last=False)
+        return net
