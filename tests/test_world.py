@@ -50,6 +50,21 @@ def test_frames_arrive_after_the_latency_and_carry_their_capture_time():
     assert f.image.shape == (480, 640, 3) and f.image.dtype == np.uint8
 
 
+def test_frames_not_drawn_while_nobody_watches_leave_the_next_frames_unchanged():
+    drawn, skipped = SimWorld(load_scenario()), SimWorld(load_scenario())
+    for w, render in ((drawn, True), (skipped, False)):
+        w.robot.command_velocity([1e-3, 0, 0, 0, 0])  # the needle moves meanwhile
+        w.step(0.5, render=render)
+    assert skipped.frame_index == drawn.frame_index  # exposed all the same, truth kept
+    assert skipped.truth_at(0.4).tip_px.tolist() == drawn.truth_at(0.4).tip_px.tolist()
+    assert skipped.camera.grab().t == 0.0  # only the frame exposed as the world was made: none since was sent
+    for w in (drawn, skipped):
+        w.robot.stop()
+        w.step(0.2)
+    a, b = drawn.camera.grab(), skipped.camera.grab()
+    assert a.t == b.t > 0.5 and np.array_equal(a.image, b.image)
+
+
 def test_truth_pixel_is_the_projection_of_the_true_tip():
     world = SimWorld(load_scenario())
     world.step(0.2)

@@ -138,8 +138,11 @@ class SimWorld:
         self._update_tissue()
 
     # --------------------------------------------------------------- stepping
-    def step(self, dt: float) -> None:
-        """Advance the world by ``dt`` seconds: robot, mechanics, camera frames."""
+    def step(self, dt: float, render: bool = True) -> None:
+        """Advance the world by ``dt`` seconds: robot, mechanics, camera frames.  ``render`` False: the
+        frames due are exposed (their truth kept) but not drawn or sent, for a stretch nobody watches
+        (the operator's jog between campaign trials, 4 % of a campaign's time); each frame is drawn from
+        its own time, so the frames after are the same."""
         if not np.isfinite(dt) or dt < 0:
             raise ValueError(f"dt must be finite and >= 0, got {dt!r}")
         end = self.clock.now() + dt
@@ -152,7 +155,7 @@ class SimWorld:
             self.clock.advance(h)
             self._update_tissue()
             if self.renderer is not None and self.clock.now() >= self._next_frame_t - 1e-9:
-                self._capture()
+                self._capture(render)
 
     def inject(self, kind: str, duration_s: float, value: float = 0.0) -> FaultConfig:
         """Start a fault now (the fault campaign injects them as a procedure reaches a phase)."""
@@ -200,7 +203,7 @@ class SimWorld:
     def _bump_angle(self, f: FaultConfig) -> float:
         return float(np.random.default_rng([self.scenario.seed, int(f.at_s * 1000)]).uniform(0, 2 * np.pi))
 
-    def _capture(self):
+    def _capture(self, render: bool = True):
         t = self._next_frame_t
         self._next_frame_t = t + self.frame_period
         self.frame_index += 1
@@ -208,7 +211,7 @@ class SimWorld:
         self.camera_state = self._camera_at(t, faults)
         self._frame_truth.append(self.truth())
         kinds = {f.kind for f in faults}
-        if "camera_freeze" in kinds:
+        if not render or "camera_freeze" in kinds:
             return
         drop = max((f.value for f in faults if f.kind == "dropped_frames"), default=0.0)
         if drop > 0 and self._fault_rng.uniform() < drop:

@@ -123,7 +123,7 @@ def operator_preposition(world: SimWorld, target: np.ndarray, rng: np.random.Gen
         if np.max(np.abs(err[:3])) < 1e-6:
             break
         world.robot.command_velocity(np.clip(4.0 * err, -2e-3, 2e-3))
-        world.step(CONTROL_DT)
+        world.step(CONTROL_DT, render=False)  # no procedure watches the jog: its frames are not drawn
     world.robot.stop()
     world.step(0.2)
 
