@@ -56,7 +56,8 @@ def draw_overlay(image: np.ndarray, record: dict | None, plan_p: np.ndarray | No
             colour = TIP if conf >= min_confidence else TIP_WEAK
             tip = _pt(record["tip_px"])
             cv2.circle(out, tip, 7, colour, 1, cv2.LINE_AA)
-            cv2.putText(out, f"{conf:.2f}", (tip[0] + 9, tip[1] - 9), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1,
+            label = "reckoned" if record.get("tip_dead_reckoned") else f"{conf:.2f}"  # carried, not seen (tip_odometry)
+            cv2.putText(out, label, (tip[0] + 9, tip[1] - 9), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1,
                         cv2.LINE_AA)
     cv2.rectangle(out, (0, 0), (out.shape[1], 24), (0, 0, 0), -1)
     cv2.putText(out, status, (6, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.5, TEXT, 1, cv2.LINE_AA)

@@ -519,7 +519,8 @@ ESTOP_KEY_HTML = (
 NOTIFY = {"contact": ("Contact", "blue"), "puncture": ("Puncture", "violet"), "hold": ("Hold", "green"),
           "aborted": ("Aborted", "red"), "estop": ("E-STOP", "red"), "retracted": ("Retracted", "gray"),
           "withdrawn": ("Needle withdrawn", "orange"), "retry": ("Insertion retried", "orange"),
-          "decoy": ("Tip look-alike left out", "yellow")}
+          "decoy": ("Tip look-alike left out", "yellow"),
+          "dead reckoning": ("Tip dead-reckoned beside a look-alike", "yellow")}
 
 
 def _status_line(s: Snapshot) -> str:

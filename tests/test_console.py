@@ -129,6 +129,9 @@ def test_overlay_draws_on_a_copy():
     assert path_pixels({"tip_px": None, "tip_m": None}, plan) is None
     marked = draw_overlay(image, {**record, "decoys_px": [[100.0, 100.0, 5.0]]}, plan, 0.3, "ALIGN")
     assert tuple(marked[100, 100]) == (255, 60, 0) and not out[95:106, 95:106].any()  # a look-alike left out
+    seen, reckoned = (draw_overlay(image, {**record, "tip_dead_reckoned": r}, plan, 0.3, "ALIGN") for r in (False, True))
+    label = (slice(170, 195), slice(305, 380))  # right of the tip and above it: its confidence, or that it is reckoned
+    assert seen[label].any() and reckoned[label].any() and not np.array_equal(seen[label], reckoned[label])
 
 
 def test_empty_passcode_is_refused(capsys):

@@ -1,4 +1,5 @@
-"""Static look-alikes of the tip: the watch, the decoder's exclusion, and a procedure that meets one."""
+"""Static look-alikes of the tip: the watch, the decoder's exclusion, and procedures that meet one (beside the
+goal: the tip dead-reckoned)."""
 
 import numpy as np
 import pytest
@@ -7,6 +8,7 @@ import torch
 from rvc.config import load_scenario
 from rvc.perception.decoy_watch import StaticDecoyWatch
 from rvc.perception.tip_net import decode
+from rvc.perception.tip_odometry import TipOdometry
 from rvc.sim.oracles import OracleContactDetector, OraclePunctureDetector, OracleTipDetector
 from rvc.trials.campaign import run_eye
 from rvc.types import TipEstimate
@@ -78,13 +80,13 @@ def test_decode_leaves_the_excluded_discs_out_of_the_map():
 
 class _LookAlike(OracleTipDetector):
     """The truth, except that once the Jacobian is learnt a fixed image point ``offset_px`` from the
-    goal, toward where the tip then is, takes the estimate once the tip comes within 30 px of it and
-    holds it until the tip is 60 px away (a vessel end the network prefers, sticky as the tracker's
+    goal, toward where the tip then is, takes the estimate once the tip comes within ``capture_px`` of it and
+    holds it until the tip is twice that away (a vessel end the network prefers, sticky as the tracker's
     crop follows it), unless the caller excludes it."""
 
-    def __init__(self, world, offset_px):
+    def __init__(self, world, offset_px, capture_px=30.0):
         super().__init__(world, noise_px=0.3, seed=world.scenario.seed)
-        self.decoy, self.offset_px, self.held = None, offset_px, False
+        self.decoy, self.offset_px, self.capture_px, self.held = None, offset_px, capture_px, False
 
     def watch(self, lp) -> None:
         st = lp.state
@@ -97,19 +99,23 @@ class _LookAlike(OracleTipDetector):
         if self.decoy is None or any(np.hypot(self.decoy[0] - u, self.decoy[1] - v) <= r for u, v, r in exclude):
             return est
         off = np.hypot(*(np.array([est.u, est.v]) - self.decoy))
-        self.held = off <= (60.0 if self.held else 30.0)
+        self.held = off <= (2 * self.capture_px if self.held else self.capture_px)
         return TipEstimate(float(self.decoy[0]), float(self.decoy[1]), 0.6, frame.t) if self.held else est
 
 
-def _trial_with_a_look_alike(offset_px=25.0):
+def _trial_with_a_look_alike(offset_px=25.0, also=lambda world, lp: None, capture_px=30.0):
     made = []
 
     def detectors(world):
-        made.append(_LookAlike(world, offset_px))
+        made.append(_LookAlike(world, offset_px, capture_px))
         return made[-1], OracleContactDetector(world), OraclePunctureDetector(world)
 
+    def on_frame(world, lp):
+        made[-1].watch(lp)
+        also(world, lp)
+
     (t,) = run_eye(load_scenario(), eye=0, per_eye=1, mpc_from=1, detectors=detectors,  # no MPC: the paper's first half
-                   on_frame=lambda world, lp: made[-1].watch(lp))
+                   on_frame=on_frame)
     assert made[-1].decoy is not None  # the look-alike was there
     return t
 
@@ -130,10 +136,34 @@ def test_without_the_watch_the_same_look_alike_holds_the_alignment(monkeypatch):
 
 
 @pytest.mark.slow
-def test_a_look_alike_beside_the_goal_ends_the_procedure_asking_for_another_goal():
+def test_beside_a_look_alike_by_the_goal_the_tip_is_dead_reckoned_to_the_hold():
+    # taken for the tip from 12 px on, as the network took eye 1's (paper campaign, 4th site): a short carry
+    t = _trial_with_a_look_alike(offset_px=10.0, capture_px=12.0)
+    events = [e for _, e, _ in t["events"]]
+    assert events.index("decoy") == events.index("dead reckoning") - 1 < events.index("aligned")
+    assert t["outcome"] == "hold" and t["in_lumen"] and not t["double_puncture"], t["message"]
+    assert t["xy_error_um"] < 16.0
+
+
+@pytest.mark.slow
+def test_with_nothing_to_reckon_from_a_look_alike_by_the_goal_ends_the_procedure_asking_for_another_goal(monkeypatch):
+    monkeypatch.setattr(TipOdometry, "start", lambda self, decoy_px: False)
     t = _trial_with_a_look_alike(offset_px=10.0)
     assert t["outcome"] == "aborted" and "click a goal farther" in t["message"], t["message"]
     assert t["duration_s"] < 15.0  # said at once, not after the first alignment's 25 s
+
+
+@pytest.mark.slow
+def test_the_microscope_moving_while_the_tip_is_dead_reckoned_is_a_safe_stop():
+    bumped = []
+
+    def bump(world, lp):
+        if not bumped and any(e == "dead reckoning" for _, e, _ in lp.events):
+            bumped.append(world.inject("microscope_bump", 0.0, 30.0))
+
+    t = _trial_with_a_look_alike(offset_px=10.0, also=bump, capture_px=12.0)
+    assert bumped and t["outcome"] == "aborted" and "dead-reckoned" in t["message"], t["message"]
+    assert t["motion_after_stop_um"] < 5.0 and not t["damage"]
 
 
 def test_a_jacobian_far_from_a_scaled_rotation_is_not_trusted_to_explain_motion():

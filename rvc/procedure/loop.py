@@ -34,6 +34,7 @@ from rvc.perception.decoy_watch import StaticDecoyWatch
 from rvc.perception.focus_watch import FocusWatch
 from rvc.perception.tip_cover import tip_cover
 from rvc.perception.retina_motion import RetinaMotion, image_jump_px
+from rvc.perception.tip_odometry import TipOdometry
 from rvc.perception.tip_motion import CONTACT_WINDOW_M, TipRetreat, UnexplainedTipMotion
 from rvc.procedure import navigation as nav
 from rvc.procedure.safety import SafetyLimits, SafetyMonitor
@@ -71,6 +72,7 @@ class ProcedureLoop:
         self.slide_detector = UnexplainedTipMotion(self.params.contact_slide_px, window_m=CONTACT_WINDOW_M)
         self.retreat_detector = TipRetreat(self.params.puncture_retreat_px)
         self.decoy_watch = StaticDecoyWatch()
+        self.tip_odometry = TipOdometry()  # the tip dead-reckoned beside a look-alike by the goal
         self.focus_watch = FocusWatch()  # the needle in the tissue: against the insertion's first frames
         self.approach_watch = FocusWatch()  # approaching it (lowering to contact): against the lowering's first frames
         self.kin = kin or SherKinematics()
@@ -317,7 +319,7 @@ class ProcedureLoop:
         self._cover = tip_cover(frame.image, around)
         if self._cover:  # the tip is unseen under glare or blood whatever the network says, the puncture cues blind
             tip = TipEstimate(tip.u, tip.v, 0.0, tip.t)
-        if tip.confidence >= p.min_tip_confidence:
+        if tip.confidence >= p.min_tip_confidence and not self._reckoning():
             self._last_tip = tip
         crop_px = (self._last_tip.u, self._last_tip.v) if self._last_tip is not None else (tip.u, tip.v)
         phase = self.state.phase
@@ -339,6 +341,7 @@ class ProcedureLoop:
         q_frame = self._q_at(frame.t)
         pose_frame = self.kin.tip_pose(q_frame)
         decoy = self._watch_decoys(tip, pose_frame.translation, frame.t)
+        tip, decoy = self._dead_reckon(tip, decoy, pose_frame.translation, frame.t)
         self._slide = self.slide_detector.update(tip, pose_frame.translation, self.state.servo.J,
                                                  self.state.lower_start_z - pose_frame.translation[2]) if (
             self.state.contact_armed and phase is nav.Phase.LOWER) else None
@@ -354,8 +357,8 @@ class ProcedureLoop:
             ncc_drop=None if self._ncc is None else self._ncc.drop, tip_cover=self._cover,
             slide_contact=bool(self._slide is not None and self._slide.fired),
             puncture=bool(self._puncture is not None and self._puncture.punctured
-                          and self.puncture_detector.stops_insertion),
-            retreat_puncture=bool(self._retreat is not None and self._retreat.fired),
+                          and (self.puncture_detector.stops_insertion or self.tip_odometry.active)),
+            retreat_puncture=bool(self._retreat is not None and self._retreat.fired and not self.tip_odometry.active),
             motion_done=self._motion_done(), request=request, goal_shift_px=self._goal_shift,
             focus_change=None if self._focus is None else self._focus.change,
             eye_moved=bool(self._focus is not None and self._focus.fired), decoy_px=decoy)
@@ -385,6 +388,39 @@ class ProcedureLoop:
             return u, v
         return None
 
+    def _reckoning(self) -> bool:
+        """The tip is dead-reckoned now (the alignment and the lowering beside a look-alike by the goal)."""
+        return self.tip_odometry.active and self.state.phase in (nav.Phase.ALIGN, nav.Phase.LOWER)
+
+    def _dead_reckon(self, tip: TipEstimate, decoy, tip_xyz, t: float) -> tuple[TipEstimate, tuple | None]:
+        """A look-alike found within ``decoy_goal_px`` of the goal: from then on the alignment and the
+        lowering see the tip dead-reckoned from the last confident estimate away from it
+        (:mod:`rvc.perception.tip_odometry`), and the puncture network's fire ends the insertion (the
+        tip-retreat cue's reference beside the look-alike is unsure).  Returns the tip to use and the
+        look-alike still to be judged by the navigation (None once reckoning: no abort); with no such
+        estimate the navigation ends the procedure asking for another goal, as before.  The
+        microscope's image jumping meanwhile (a bump, a zoom) breaks the reckoning: a safe stop."""
+        st, odo = self.state, self.tip_odometry
+        if st.phase is nav.Phase.ALIGN and not st.contact_armed and not odo.active:
+            odo.observe(tip, tip_xyz)
+        if decoy is not None and st.goal_px is not None:
+            goal = np.asarray(st.goal_px, float) + np.asarray(self._goal_shift, float)
+            if odo.active:
+                decoy = None
+            elif np.linalg.norm(np.asarray(decoy) - goal) <= self.params.decoy_goal_px and odo.start(decoy):
+                a = odo.anchor[0]
+                self.events.append((t, "dead reckoning", f"a look-alike by the goal: the tip is carried from its estimate at "
+                                                         f"({a[0]:.0f}, {a[1]:.0f}) px with the robot's motion"))
+                decoy = None
+        if not self._reckoning():
+            return tip, decoy
+        if self._image_jump is not None and self._image_jump >= CAMERA_JUMP_PX:
+            self._safety_stop(t, f"the microscope image jumped {self._image_jump:.0f} px while the tip was dead-reckoned "
+                                 "beside a look-alike: its place is no longer known")
+        tip = odo.estimate(tip_xyz, st.servo.J, tip.t)
+        self._last_tip = tip
+        return tip, decoy
+
     def _track_retina(self, frame, request: str | None, tip_px) -> None:
         """Goal re-registration: where the retina's image motion since the frame at Start has
         carried the clicked goal, as a shift of it (a transform few features agree with keeps
@@ -398,6 +434,7 @@ class ProcedureLoop:
         if request == "start" and phase is nav.Phase.READY:
             self._retina, self._goal_shift, self._retina_M = RetinaMotion(frame.image), (0.0, 0.0), None
             self.decoy_watch.reset()
+            self.tip_odometry.reset()
         elif phase in (nav.Phase.IDLE, nav.Phase.READY):
             self._retina, self._goal_shift, self._retina_M = None, (0.0, 0.0), None
         elif self._retina is not None and self.state.goal_px is not None:
@@ -466,6 +503,7 @@ class ProcedureLoop:
             "focus_change": None if self._focus is None else self._focus.change,
             "image_jump_px": self._image_jump,
             "decoys_px": [list(d) for d in self.decoy_watch.excluded(self._retina_M)],  # left out of the tip search
+            "tip_dead_reckoned": self._reckoning(),  # tip_px carried with the robot's motion (tip_odometry.py)
             "q": js.q.tolist(),
             "tip_m": pose.translation.tolist(),
             "rcm_error_um": None if rcm is None else rcm * 1e6,

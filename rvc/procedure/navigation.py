@@ -106,10 +106,12 @@ class ProcedureParams:
     # no servo waypoint this far in XY from where the procedure started: a goal in view is never that far (the
     # paper's view is 4.7 x 3.5 mm); a wrong Jacobian or a false tip would otherwise walk the needle away
     max_align_travel_m: float = 6e-3
-    # a static look-alike of the tip found this near the goal ends the procedure, asking for another goal: the
-    # tip there is not told apart from it.  In the paper campaign's trial 3 (eye 0) the look-alike, the end of
-    # the target vein under the needle's shaft 10 px from the goal, was left out of the map and the estimate
-    # sat on its flanks 6-9 px either side for the 25 s the first alignment has (throwaway replay)
+    # a static look-alike of the tip found this near the goal: the tip there is not told apart from it.  In the
+    # paper campaign's trial 4 (eye 1) the look-alike, the end of the target vein under the needle's shaft 10 px
+    # from the goal, was left out of the map and the estimate sat on its flanks 3-10 px from the tip for the 25 s
+    # the first alignment has; the loop dead-reckons the tip from there on (rvc.perception.tip_odometry), and
+    # without a confident estimate away from the look-alike to reckon from the procedure ends, asking for
+    # another goal
     decoy_goal_px: float = 15.0
     min_servo_gain: float = 0.25  # overshoots halve the servo step down to this share
     settle_frames: int = 5  # frames whose median tip pixel judges the alignment (robust to outliers)
