@@ -9,8 +9,10 @@ robot, though, and the Broyden Jacobian says how the robot's XY travel moves its
 look-alike is found by the goal it takes the last of them away from the look-alike as its
 anchor and carries it with the encoders, ``anchor_px + J (xy - anchor_xy)``.  It is for the
 alignment and the lowering only: the needle is above the tissue there, so nothing holds the tip
-back from where the robot puts it (a lowering along robot Z moves the image by the microscope's
-few degrees of tilt, ~6 px per mm in the default scenario: a fraction of a pixel to the contact).
+back from where the robot puts it.  What it cannot see: the Jacobian's own error over the carry,
+and the image motion of a lowering along robot Z (the microscope's few degrees of tilt, ~6 px per
+mm in the default scenario); at that site the tip landed 3.4 px (25 um) from the goal, 2 px of it
+the drift of its 0.35 mm lowering.
 """
 
 from __future__ import annotations
