@@ -12,7 +12,7 @@ alignment and the lowering only: the needle is above the tissue there, so nothin
 back from where the robot puts it.  What it cannot see: the Jacobian's own error over the carry,
 and the image motion of a lowering along robot Z (the microscope's few degrees of tilt, ~6 px per
 mm in the default scenario); at that site the tip landed 3.4 px (25 um) from the goal, 2 px of it
-the drift of its 0.35 mm lowering.
+the drift of its 0.30 mm lowering.
 """
 
 from __future__ import annotations
