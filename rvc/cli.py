@@ -93,7 +93,8 @@ def _bench(args) -> int:
     result = {"render": render}
     print(f"render: median {render['median_ms']:.2f} ms, p95 {render['p95_ms']:.2f} ms per 640x480 frame "
           f"({render['median_ms'] / 10.0:.2f} x the 10 ms target, {render['median_ms'] / 33.3:.2f} x the 33 ms frame)")
-    result["perception"] = _bench_perception(frames, args.threads, _device(args))
+    device = _device(args)
+    result["perception"] = _bench_perception(frames, args.threads, device)
     from rvc.control.bench import bench_optimizer
 
     opt = result["optimizer"] = bench_optimizer()
@@ -108,10 +109,26 @@ def _bench(args) -> int:
     print(f"E-stop: API call to zero commanded velocity median {stop['median_ms']:.3f} ms, max {stop['max_ms']:.3f} ms "
           f"over {stop['samples']} procedures ({stop['median_ms'] / stop['control_cycle_ms']:.3f} of the "
           f"{stop['control_cycle_ms']:.0f} ms control cycle)")
+    if args.campaign_eyes:
+        result["campaign"] = _bench_campaign(scenario, args.campaign_eyes, args.campaign_per_eye, args.jobs, device)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(result, indent=2))
     return 0
+
+
+def _bench_campaign(scenario, eyes: int, per_eye: int, jobs: int, device: str) -> dict:
+    """The campaign's real-time factor with perception included (issue 6): ``rvc trials`` with the shipped
+    networks, the first half without MPC, ``jobs`` eyes at a time, into a folder thrown away after."""
+    from rvc.trials.campaign import run_campaign
+
+    with tempfile.TemporaryDirectory(prefix="rvc-bench-") as tmp:
+        s = run_campaign(scenario, eyes, per_eye, "paper", jobs, Path(tmp), device=device)
+    out = {"eyes": eyes, "per_eye": per_eye, "jobs": jobs, "n_trials": s["n_trials"], "n_success": s["n_success"],
+           "realtime_factor": s["realtime_factor"], "wall_s": s["wall_s"]}
+    print(f"campaign: {eyes} eyes x {per_eye} trials, {jobs} at a time: {out['realtime_factor']:.2f} x real time with "
+          f"perception ({out['wall_s']:.0f} s wall; {out['n_success']} / {out['n_trials']} succeeded)")
+    return out
 
 
 def _bench_perception(frames, threads: int, device: str = "cpu") -> dict:
@@ -809,6 +826,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--frames", type=COUNT, default=200)
     b.add_argument("--threads", type=COUNT, default=2, help="torch threads of the perception timing")
     b.add_argument("--out", default=None, help="write the figures as JSON here")
+    b.add_argument("--campaign-eyes", type=INDEX, default=4,
+                   help="eyes of the campaign timed for its real-time factor (default the paper's 4; 0: none)")
+    b.add_argument("--campaign-per-eye", type=COUNT, default=6, help="trials per eye of that campaign (the paper's 6)")
+    b.add_argument("--jobs", type=COUNT, default=2, help="eyes of that campaign run in parallel processes")
     _add_device(b)
     b.set_defaults(func=_bench)
     return p

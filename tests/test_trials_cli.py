@@ -20,6 +20,8 @@ DESIGN_KEYS = {"n_trials", "n_success", "double_punctures", "aborted", "xy_error
     (["eval", "tip", "--n", "-1"], "argument --n: must be at least 1, got -1"),
     (["eval", "tip", "--start", "-5"], "argument --start: must be at least 0, got -5"),
     (["bench", "--frames", "0"], "argument --frames: must be at least 1"),
+    (["bench", "--campaign-eyes", "-1"], "argument --campaign-eyes: must be at least 0, got -1"),
+    (["bench", "--campaign-per-eye", "0"], "argument --campaign-per-eye: must be at least 1"),
     (["train", "tip", "--crop", "8"], "argument --crop: must be at least 32, got 8"),
 ])
 def test_bad_counts_are_refused_naming_the_option_before_anything_runs(argv, message, tmp_path, capsys):
@@ -140,3 +142,13 @@ def test_the_puncture_network_advises_unless_the_campaign_asks_it_to_stop_insert
     assert real_detectors(world, network_stops=True)[2].stops_insertion
     assert build_parser().parse_args(["trials", "--network-stops", "--out", "x"]).network_stops
     assert not build_parser().parse_args(["trials", "--out", "x"]).network_stops
+
+
+@pytest.mark.slow
+def test_the_bench_times_a_campaign_with_the_shipped_networks(capsys):
+    from rvc.cli import _bench_campaign
+
+    r = _bench_campaign(load_scenario(), eyes=1, per_eye=1, jobs=1, device="cpu")
+    assert r["n_trials"] == 1 and r["eyes"] == 1 and r["per_eye"] == 1 and r["jobs"] == 1
+    assert r["realtime_factor"] > 0 and r["wall_s"] > 0
+    assert "x real time with perception" in capsys.readouterr().out
