@@ -403,11 +403,11 @@ class ProcedureLoop:
         st, odo = self.state, self.tip_odometry
         if st.phase is nav.Phase.ALIGN and not st.contact_armed and not odo.active:
             odo.observe(tip, tip_xyz)
-        if decoy is not None and st.goal_px is not None:
+        if odo.active:
+            decoy = None  # a further look-alike changes nothing once reckoning
+        elif decoy is not None and st.goal_px is not None:
             goal = np.asarray(st.goal_px, float) + np.asarray(self._goal_shift, float)
-            if odo.active:
-                decoy = None
-            elif np.linalg.norm(np.asarray(decoy) - goal) <= self.params.decoy_goal_px and odo.start(decoy):
+            if np.linalg.norm(np.asarray(decoy) - goal) <= self.params.decoy_goal_px and odo.start(decoy):
                 a = odo.anchor[0]
                 self.events.append((t, "dead reckoning", f"a look-alike by the goal: the tip is carried from its estimate at "
                                                          f"({a[0]:.0f}, {a[1]:.0f}) px with the robot's motion"))
