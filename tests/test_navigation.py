@@ -336,6 +336,26 @@ def test_lowering_cap_aborts():
     assert s.phase is Phase.ABORTED and "no contact" in s.message
 
 
+def test_a_dead_reckoned_tip_meets_the_tissue_by_the_ncc_drop_alone_at_its_own_threshold():
+    """Session 32, a tilted campaign's trial 16: reckoned (no slide to see), the drop stayed under the card's
+    gamma and the lowering went on 2.3 mm past the contact."""
+    drop = P.reckoned_contact_drop + 0.01
+    s, _ = lowering()
+    s, c = nav.step(s, obs(0.5, ncc_drop=drop, motion_done=False), P)
+    assert s.phase is Phase.LOWER  # a tip seen: its slide, not this drop, says contact
+    s, c = nav.step(s, obs(0.6, ncc_drop=drop, tip_reckoned=True, motion_done=False), P)
+    assert s.phase is Phase.CONTACT and c.motion == "stop" and s.message == "contact (NCC drop, the tip dead-reckoned)"
+
+
+def test_a_dead_reckoned_lowering_that_meets_nothing_stops_asking_for_another_goal():
+    deep = (0, 0, 1e-3 - P.max_reckoned_lowering_m - 1e-5)
+    s, _ = lowering()
+    s, c = nav.step(s, obs(0.5, xyz=deep, ncc_drop=0.01, motion_done=False), P)
+    assert s.phase is Phase.LOWER
+    s, c = nav.step(s, obs(0.6, xyz=deep, ncc_drop=0.01, tip_reckoned=True, motion_done=False), P)
+    assert s.phase is Phase.ABORTED and c.motion == "stop" and "click a goal farther" in s.message
+
+
 def test_tip_lost_holds_then_aborts():
     s = started()
     s, c = nav.step(s, obs(0.1, px=None), P)

@@ -1,6 +1,6 @@
 """Goal re-registration: the retina's image motion since Start, a similarity transform fitted to
-ORB matches against the Start frame (a bumped microscope, a breathing eye or a magnification change
-moves the clicked vein in the image)."""
+the Start frame's corners tracked by Lucas-Kanade, or to ORB matches when too few of them agree (a
+bumped microscope, a breathing eye or a magnification change moves the clicked vein in the image)."""
 
 import dataclasses
 
@@ -54,6 +54,38 @@ def test_a_magnification_change_carries_the_clicked_vein_point_with_it(world, px
     assert np.hypot(*(truth - goal)) > 30.0  # the clicked pixel no longer marks the vein
     assert np.hypot(*(np.array(m.apply(goal)) - truth)) < 2.5  # about 10 um at 210 px/mm
     assert m.scale == pytest.approx(px_per_mm / cam.px_per_mm, rel=0.02)
+
+
+def test_a_breathing_eye_is_followed_to_a_fraction_of_a_pixel_while_the_needle_moves():
+    """Session 32: ORB matches alone were 0.58 px off (median) under the breathing scenario's focus changes."""
+    w = SimWorld(load_scenario("breathing"))
+    w.step(0.1)
+    start = w.camera.grab()
+    target, goal = simulated_click(w, np.random.default_rng(3))
+    seen_at = lambda t: project(w.camera_state, (target + w.eye_offset(t) - w.eye_offset(start.t))[None])[0]  # noqa: E731
+    motion, errors, moved = RetinaMotion(start.image), [], []
+    for k in range(75):  # 2.5 s: half a breath, the needle swept across the view
+        w.robot.command_velocity(np.array([3e-3 * np.sin(k / 8), 3e-3 * np.cos(k / 10), 0.0, 0.0, 0.0]))
+        w.step(1 / 30)
+        frame = w.camera.grab()
+        m = motion.transform(frame.image)
+        truth = seen_at(frame.t)
+        errors.append(np.hypot(*(np.array(m.apply(seen_at(start.t))) - truth)))
+        moved.append(np.hypot(*(truth - seen_at(start.t))))
+    assert max(moved) > 0.3  # the vein moved in the image ...
+    assert np.median(errors) < 0.1 and max(errors) < 0.25  # ... and the transform followed it
+
+
+def test_after_a_zoom_the_transform_is_kept_frame_after_frame(world):
+    cam = world.camera_state
+    scene = world.render_scene(world.clock.now())
+    ref = world.renderer.render(scene, cam)
+    zoomed = [world.renderer.render(scene, dataclasses.replace(cam, px_per_mm=cam.px_per_mm * k)) for k in (1.3, 1.31)]
+    motion = RetinaMotion(ref)
+    for k, image in zip((1.3, 1.31), zoomed):  # the jump: ORB; the next frame: tracked from it
+        m = motion.transform(image)
+        assert m.scale == pytest.approx(k, rel=0.003)
+        assert m.apply((320.0, 240.0)) == pytest.approx((320.0, 240.0), abs=1.0)  # the zoom is about the centre
 
 
 def test_nothing_to_match_is_no_motion_with_no_support(frame):

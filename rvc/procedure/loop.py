@@ -361,7 +361,8 @@ class ProcedureLoop:
             retreat_puncture=bool(self._retreat is not None and self._retreat.fired and not self.tip_odometry.active),
             motion_done=self._motion_done(), request=request, goal_shift_px=self._goal_shift,
             focus_change=None if self._focus is None else self._focus.change,
-            eye_moved=bool(self._focus is not None and self._focus.fired), decoy_px=decoy)
+            eye_moved=bool(self._focus is not None and self._focus.fired), decoy_px=decoy,
+            tip_reckoned=self._reckoning())
         self.state, cmd = nav.step(self.state, obs, p)
         self._solve_ms = None
         try:

@@ -117,6 +117,15 @@ class ProcedureParams:
     settle_frames: int = 5  # frames whose median tip pixel judges the alignment (robust to outliers)
     contact_settle_s: float = 0.1  # pause between contact and insertion
     max_lowering_m: float = 3.0e-3  # no contact within this much lowering -> abort
+    # the tip dead-reckoned beside a look-alike (rvc.perception.tip_odometry) shows no slide, so the NCC drop alone
+    # sees the contact; at the contact card's gamma it did not, in a tilted campaign (session 32, trial 16): the
+    # drop stayed 0.04-0.08 and the lowering went on 2.3 mm past the contact, the tip broke.  While reckoning the
+    # contact is this drop (the largest before the true contact in 142 lowerings of four campaigns: 0.056, 4 of
+    # them at 0.05 or more; a contact declared in free space ends in an insertion cap and its retry) ...
+    reckoned_contact_drop: float = 0.05
+    # ... and no contact within this much reckoned lowering is a stop asking for another goal (those lowerings
+    # began 151 um above the true contact, median, 339 at most)
+    max_reckoned_lowering_m: float = 0.4e-3
     # hard cap on insertion past contact: the deepest tenting (60 um of forward cut) along a needle ~30 degrees
     # down is ~70 um; in campaigns the far wall gave 22-60 um past the puncture, 92-156 um past the insertion start
     max_insertion_m: float = 100e-6
@@ -195,6 +204,7 @@ class Observation:
     focus_change: float | None = None  # the focus watch: the retina's sharpness change since the insertion began
     eye_moved: bool = False  # the focus watch fired: the eye moves under the needle (focus_watch.py)
     decoy_px: tuple[float, float] | None = None  # a static look-alike of the tip found on this frame (decoy_watch.py)
+    tip_reckoned: bool = False  # the tip is dead-reckoned beside a look-alike (tip_odometry.py): it shows no slide
 
 
 @dataclass(frozen=True)
@@ -500,6 +510,13 @@ def _lower(state: NavState, obs: Observation, params: ProcedureParams):
         return _contact_found(state, obs, "NCC drop" if obs.contact else "tip slide")
     if state.lower_start_z - obs.tip_xyz[2] > params.max_lowering_m:
         return abort(state, obs.t, f"no contact within {params.max_lowering_m * 1e3:.1f} mm of lowering")
+    if obs.tip_reckoned:
+        if (obs.ncc_drop or 0.0) >= params.reckoned_contact_drop:
+            return _contact_found(state, obs, "NCC drop, the tip dead-reckoned")
+        if state.lower_start_z - obs.tip_xyz[2] > params.max_reckoned_lowering_m:
+            return abort(state, obs.t, f"no contact seen within {params.max_reckoned_lowering_m * 1e3:.1f} mm of "
+                                       "lowering with the tip dead-reckoned beside a look-alike: click a goal farther "
+                                       "from it")
     px, stop = _servoing_tip(state, obs, params)
     if stop:
         return stop
