@@ -93,7 +93,7 @@ class RetinaMotion:
             raise ValueError(f"frame size {image.shape[:2]} differs from the reference frame's {self._shape}")
         gray = _gray_small(image)
         m = self._track(gray)
-        if m.inliers < MIN_TRACKED_SHARE * len(self._corners):
+        if m.inliers < MIN_TRACKED_SHARE * max(len(self._corners), 1):  # no corners at all: ORB too
             m = self._match(gray)
         if m.inliers:
             self._last = m.M
