@@ -19,7 +19,9 @@ to track), ORB feature matches, which need no prior, give the transform instead.
 (Phase correlation, used before both, measures a shift only: after a zoom it kept the
 goal on the old pixel, and a fault run landed 180 um from the vein and cut the retina.
 ORB alone, session 31's: 2.7 ms a frame and 0.58 px median error under the breathing
-scenario, against Lucas-Kanade's 1.1 ms and 0.04 px, session 32.)
+scenario, against Lucas-Kanade's 1.1 ms and 0.04 px, session 32.)  Lucas-Kanade's points are
+sub-pixel, their RANSAC tolerance 0.5 px, so that the needle's slowly moving corners fall out (at
+2 px the goal moved 0.03-0.05 px median over recorded procedures of a still eye, at 0.5 px 0.01-0.03).
 """
 
 from __future__ import annotations
@@ -36,7 +38,8 @@ HIGHPASS_SIGMA = 3.0  # halved px: the blur taken off the images Lucas-Kanade tr
 LK_WINDOW = (15, 15)
 LK_LEVELS = 2  # pyramid levels above the halved frame: about 30 halved px of motion from the prediction
 MIN_TRACKED_SHARE = 0.5  # of the corners agreeing with the fit, below which ORB matching decides
-RANSAC_PX = 2.0  # reprojection tolerance, full-resolution px
+RANSAC_PX = 2.0  # reprojection tolerance, full-resolution px (ORB keypoints)
+LK_RANSAC_PX = 0.5  # ... of the sub-pixel Lucas-Kanade points
 
 
 @dataclass(frozen=True)
@@ -65,11 +68,11 @@ def _highpass(gray: np.ndarray) -> np.ndarray:
     return cv2.addWeighted(gray, 1.0, cv2.GaussianBlur(gray, (0, 0), HIGHPASS_SIGMA), -1.0, 128.0)
 
 
-def _fit(src: np.ndarray, dst: np.ndarray) -> RetinaTransform:
+def _fit(src: np.ndarray, dst: np.ndarray, tolerance_px: float) -> RetinaTransform:
     """The similarity taking ``src`` to ``dst`` (full-resolution px), RANSAC."""
     if len(src) < 3:
         return NO_MOTION
-    M, inliers = cv2.estimateAffinePartial2D(src, dst, method=cv2.RANSAC, ransacReprojThreshold=RANSAC_PX)
+    M, inliers = cv2.estimateAffinePartial2D(src, dst, method=cv2.RANSAC, ransacReprojThreshold=tolerance_px)
     return NO_MOTION if M is None else RetinaTransform(M, int(inliers.sum()))
 
 
@@ -107,7 +110,7 @@ class RetinaMotion:
         found, status, _ = cv2.calcOpticalFlowPyrLK(self._ref, _highpass(gray), self._corners, guess, winSize=LK_WINDOW,
                                                     maxLevel=LK_LEVELS, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         ok = status.ravel() == 1
-        return _fit(self._corners[ok] / SCALE, found[ok] / SCALE)
+        return _fit(self._corners[ok] / SCALE, found[ok] / SCALE, LK_RANSAC_PX)
 
     def _match(self, gray: np.ndarray) -> RetinaTransform:
         """ORB feature matches (cross-checked), which need no prior."""
@@ -117,7 +120,7 @@ class RetinaMotion:
         matches = self._matcher.match(self._desc, desc)
         src = self._pts[[m.queryIdx for m in matches]]
         dst = np.float32([kp[m.trainIdx].pt for m in matches]) / SCALE
-        return _fit(src, dst)
+        return _fit(src, dst, RANSAC_PX)
 
 
 def image_jump_px(M_before: np.ndarray, M_now: np.ndarray, px) -> float:
