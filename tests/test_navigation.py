@@ -159,6 +159,24 @@ def test_a_backward_drift_is_realigned_in_place_and_never_taken_for_contact():
         assert s.phase is Phase.LOWER
 
 
+def test_lowering_far_below_the_first_drift_without_a_contact_stops():
+    """Session 32, a paper campaign's trial 19: a re-alignment in the tissue punctured both walls unseen, and
+    eleven more drifts took the needle 1.2 mm past the contact."""
+    s, _ = lowering()
+    s, _ = run(s, [obs(0.4 + 0.1 * j, px=(317.0, 240.0), xyz=(0, 0, 0.96e-3)) for j in range(3)])  # backward
+    assert s.phase is Phase.ALIGN and s.first_drift_z == pytest.approx(0.96e-3)
+    s, _ = run(s, [obs(0.7 + 0.02 * j, xyz=(0, 0, 0.96e-3)) for j in range(3)])
+    deeper = (0, 0, 0.96e-3 - P.redrift_depth_m - 1e-5)  # a forward drift further down: lift, re-align
+    s, _ = run(s, [obs(0.8 + 0.1 * j, px=(323.0, 240.0), xyz=deeper) for j in range(3)])
+    assert s.event == "drift" and s.first_drift_z == pytest.approx(0.96e-3) and s.drift_z == pytest.approx(deeper[2])
+    s, _ = run(s, [obs(1.1 + 0.1 * j, xyz=(0, 0, deeper[2] + P.drift_lift_m)) for j in range(3)])
+    assert s.phase is Phase.LOWER
+    s, c = nav.step(s, obs(1.5, xyz=(0, 0, 0.96e-3 - P.max_past_drift_m + 1e-5), motion_done=False), P)
+    assert s.phase is Phase.LOWER
+    s, c = nav.step(s, obs(1.6, xyz=(0, 0, 0.96e-3 - P.max_past_drift_m - 1e-5), motion_done=False), P)
+    assert s.phase is Phase.ABORTED and c.motion == "stop" and "first drifted" in s.message
+
+
 def test_a_backward_drift_with_the_needles_look_changed_is_the_tenting_wall_contact():
     s, _ = lowering()
     below = P.backward_drift_min_drop - 0.005

@@ -126,6 +126,11 @@ class ProcedureParams:
     # ... and no contact within this much reckoned lowering is a stop asking for another goal (those lowerings
     # began 151 um above the true contact, median, 339 at most)
     max_reckoned_lowering_m: float = 0.4e-3
+    # lowered this far below the lowering's first drift (27 of 30 first forward drifts came with the tip on the
+    # tissue, session 31) without a contact seen: a stop, the needle may be in the tissue.  Over 241 lowerings of
+    # twelve campaigns (session 32) the deepest went 345 um below it; one went 978: its re-alignment in the
+    # tissue had punctured both walls unseen, and eleven more drifts took it 1.2 mm past the contact
+    max_past_drift_m: float = 0.4e-3
     # hard cap on insertion past contact: the deepest tenting (60 um of forward cut) along a needle ~30 degrees
     # down is ~70 um; in campaigns the far wall gave 22-60 um past the puncture, 92-156 um past the insertion start
     max_insertion_m: float = 100e-6
@@ -237,6 +242,7 @@ class NavState:
     tip_seen_t: float | None = None
     contact_armed: bool = False
     drift_z: float | None = None  # kinematic tip height where the last drift during the lowering was seen
+    first_drift_z: float | None = None  # ... and where its first one was
     lifting: bool = False  # lifting off before a re-alignment
     servo_gain: float = 1.0  # share of the servo step taken (halved after each overshoot of the goal)
     settled_err: tuple[float, float] | None = None  # goal minus the settled tip pixel before the last step
@@ -335,7 +341,8 @@ def step(state: NavState, obs: Observation, params: ProcedureParams) -> tuple[Na
                        start_xy=(float(obs.tip_xyz[0]), float(obs.tip_xyz[1])),
                        rearm=False, insert_from=None,
                        servo=restart_reference(state.servo), recent_px=(), contact_armed=False,
-                       drift_z=None, lifting=False, probe=())  # a probe cut short by a stop starts over
+                       drift_z=None, first_drift_z=None, lifting=False,
+                       probe=())  # a probe cut short by a stop starts over
     if req == "retract":
         if state.phase not in (Phase.HOLD, Phase.ABORTED):
             return dataclasses.replace(state, message="retract is for after a hold or an abort"), Command()
@@ -510,6 +517,9 @@ def _lower(state: NavState, obs: Observation, params: ProcedureParams):
         return _contact_found(state, obs, "NCC drop" if obs.contact else "tip slide")
     if state.lower_start_z - obs.tip_xyz[2] > params.max_lowering_m:
         return abort(state, obs.t, f"no contact within {params.max_lowering_m * 1e3:.1f} mm of lowering")
+    if state.first_drift_z is not None and state.first_drift_z - obs.tip_xyz[2] > params.max_past_drift_m:
+        return abort(state, obs.t, f"no contact seen {params.max_past_drift_m * 1e3:.1f} mm below where the tip first "
+                                   "drifted while lowering: the needle may be in the tissue")
     if obs.tip_reckoned:
         if (obs.ncc_drop or 0.0) >= params.reckoned_contact_drop:
             return _contact_found(state, obs, "NCC drop, the tip dead-reckoned")
@@ -531,12 +541,13 @@ def _lower(state: NavState, obs: Observation, params: ProcedureParams):
         return state, Command()
     off = median - current_goal(state, obs)
     if np.linalg.norm(off) > params.drift_px:
+        z = float(obs.tip_xyz[2])
+        state = dataclasses.replace(state, first_drift_z=z if state.first_drift_z is None else state.first_drift_z)
         if float(off @ _needle_heading_px(state, obs)) < 0:  # backward: not the pressed tip's slide ...
             if (obs.ncc_drop or 0.0) >= params.backward_drift_min_drop:  # ... but the tenting wall's pull
                 return _contact_found(state, obs, "the tip fell back along the needle as its look changed")
             state = _enter(state, Phase.ALIGN, obs.t, "drift", servo=restart_reference(state.servo))
             return _servo_move(state, obs, median, params)
-        z = float(obs.tip_xyz[2])
         if state.drift_z is None or z <= state.drift_z - params.redrift_depth_m:
             return _lift_off(state, obs, z, params)
         if (obs.ncc_drop or 0.0) >= params.redrift_min_drop:
@@ -636,7 +647,8 @@ def _retry(state: NavState, obs: Observation, params: ProcedureParams, ratio: fl
     why = (f"insertion cap without a puncture, the tip moving with the robot ({ratio:.2f} of its travel): "
            "not on the vein; out along the needle to lower again")
     state = _enter(state, Phase.ALIGN, obs.t, "retry", message=why, retries=state.retries + 1, contact_xyz=None,
-                   drift_z=None, lifting=True, rearm=True, insert_from=None, servo=restart_reference(state.servo))
+                   drift_z=None, first_drift_z=None, lifting=True, rearm=True, insert_from=None,
+                   servo=restart_reference(state.servo))
     return _move(state, obs.tip_xyz - params.retract_m * obs.tip_axis, params.retract_speed_m_s)
 
 
