@@ -61,3 +61,39 @@ def test_assisted_trial_reacts_to_truth_with_human_delays(tmp_path):
     assert write_report(tmp_path / "assisted").is_file()  # the campaign report takes operator trials too
     report = write_comparison([tmp_path / "assisted"], tmp_path / "cmp")
     assert "assisted" in report.read_text() and (tmp_path / "cmp" / "figures" / "I_z_overshoot.png").is_file()
+
+
+def test_the_operator_backs_a_needle_left_in_the_tissue_out_along_itself_before_moving_on():
+    """Session 32: after a stop 0.4 mm down, the jog to the next site went straight through the tissue and
+    cut an artery (the next trial began with the tip on the tissue)."""
+    sc = load_scenario(None)
+    world = SimWorld(sc.with_seed(sc.seed))
+    world.step(0.1)
+    rng = np.random.default_rng(0)
+    target, _ = simulated_click(world, rng)
+    operator_preposition(world, target, rng, (0.4e-3, 1.0e-3))
+    q = world.robot.q_true.copy()
+    tip = world.kin.tip_pose(q).translation
+    deep = world.eye.surface_z(tip[:2]) - 0.3e-3 - tip[2]  # straight down, 0.3 mm into the tissue
+    world.place_needle(q + np.r_[0.0, 0.0, deep, 0.0, 0.0])
+    world.step(0.05)
+    assert world.truth().contact
+    damage = len(world.truth().damage)
+    pose = world.tip_pose
+    start, axis = pose.translation.copy(), pose.rotation[:, 2]
+    in_tissue, step = [], world.step
+
+    def watched(dt, render=True):
+        step(dt, render)
+        p = world.tip_pose.translation
+        if p[2] < world.eye.surface_z(p[:2]):
+            in_tissue.append(p - start)
+
+    world.step = watched
+    target, _ = simulated_click(world, rng)
+    operator_preposition(world, target, rng, (0.4e-3, 1.0e-3))
+    assert in_tissue and max(np.linalg.norm(np.cross(d, axis)) for d in in_tissue) < 5e-6  # only along the needle
+    truth = world.truth()
+    assert not truth.contact and truth.damage[damage:] == ()
+    tip = world.tip_pose.translation
+    assert 0.1e-3 <= tip[2] - world.eye.surface_z(tip[:2]) <= 0.3e-3  # above the next site, as asked

@@ -34,6 +34,7 @@ CONTROL_DT = 0.004
 TRIAL_LIMIT_S = 150.0
 SUCCESS_XY_UM = 30.0
 EDGE_PX = 60  # simulated clicks stay this far inside the image
+CLEAR_M = 50e-6  # the operator backs a needle out along itself until its tip is this far above the tissue
 SPARE_EYES = 5
 CLICK_MIN_COS = (0.7, 0.5)  # a clicked vein runs within 45 degrees of the needle heading, failing that 60
 PROTOCOLS = ("paper", "console")  # how each trial starts: run_eye
@@ -115,17 +116,30 @@ def operator_preposition(world: SimWorld, target: np.ndarray, rng: np.random.Gen
             break
     else:
         raise RuntimeError(f"eye seed {world.scenario.seed}: no start position in view near the target")
-    q_goal = q.copy()
-    q_goal[:3] += start - world.kin.tip_pose(q).translation
+    pose = world.kin.tip_pose(q)
+    here, axis = pose.translation, pose.rotation[:, 2]
+    out_z = world.eye.surface_z(here[:2]) + CLEAR_M
+    if here[2] < out_z and axis[2] < 0:  # left in the tissue (a stop there): back out along the needle, then up
+        _jog(world, q + np.r_[(here[2] - out_z) / axis[2] * -axis, 0.0, 0.0], straight=True)
+        q = world.robot.q_true.copy()
+        _jog(world, q + np.r_[0.0, 0.0, max(start[2] - world.kin.tip_pose(q).translation[2], 0.0), 0.0, 0.0])
+    q = world.robot.q_true.copy()
+    _jog(world, q + np.r_[start - world.kin.tip_pose(q).translation, 0.0, 0.0])
+    world.step(0.2)
+
+
+def _jog(world: SimWorld, q_goal: np.ndarray, straight: bool = False) -> None:
+    """The operator's jog of the SHER stages to ``q_goal`` (within the joint limits), through its velocity
+    interface; ``straight``: along the line to it (each stage's speed capped alone bends the path)."""
     q_goal = world.kin.clip_to_limits(q_goal)
     for _ in range(int(20.0 / CONTROL_DT)):
         err = q_goal - world.robot.q_true
         if np.max(np.abs(err[:3])) < 1e-6:
             break
-        world.robot.command_velocity(np.clip(4.0 * err, -2e-3, 2e-3))
+        v = 4.0 * err
+        world.robot.command_velocity(v * min(1.0, 2e-3 / np.max(np.abs(v))) if straight else np.clip(v, -2e-3, 2e-3))
         world.step(CONTROL_DT, render=False)  # no procedure watches the jog: its frames are not drawn
     world.robot.stop()
-    world.step(0.2)
 
 
 class TrialRecorder:
