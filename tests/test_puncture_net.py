@@ -41,5 +41,5 @@ def test_one_training_step_runs_and_lowers_its_loss():
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
     assert losses[-1] < losses[0]
