@@ -159,6 +159,20 @@ def test_a_backward_drift_is_realigned_in_place_and_never_taken_for_contact():
         assert s.phase is Phase.LOWER
 
 
+def test_a_backward_drift_below_an_earlier_drift_lifts_off_before_re_aligning():
+    """Session 32, a paper campaign's trial 19: re-aligned in place 33 um below the lowering's first drift, the
+    tip on the tissue was dragged through both walls of the vein."""
+    s, _ = lowering()
+    s, _ = run(s, [obs(0.4 + 0.1 * j, px=(317.0, 240.0), xyz=(0, 0, 0.96e-3)) for j in range(3)])
+    assert s.phase is Phase.ALIGN and s.event == "drift" and not s.lifting  # the first: in place
+    s, _ = run(s, [obs(0.7 + 0.02 * j, xyz=(0, 0, 0.96e-3)) for j in range(3)])
+    assert s.phase is Phase.LOWER
+    below = (0, 0, 0.96e-3 - 20e-6)
+    s, cmds = run(s, [obs(0.8 + 0.1 * j, px=(317.0, 240.0), xyz=below) for j in range(3)])
+    assert s.phase is Phase.ALIGN and s.event == "drift" and s.lifting
+    np.testing.assert_allclose(cmds[-1].waypoint, [0, 0, below[2] + P.drift_lift_m])
+
+
 def test_lowering_far_below_the_first_drift_without_a_contact_stops():
     """Session 32, a paper campaign's trial 19: a re-alignment in the tissue punctured both walls unseen, and
     eleven more drifts took the needle 1.2 mm past the contact."""

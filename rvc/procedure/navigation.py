@@ -546,6 +546,11 @@ def _lower(state: NavState, obs: Observation, params: ProcedureParams):
         if float(off @ _needle_heading_px(state, obs)) < 0:  # backward: not the pressed tip's slide ...
             if (obs.ncc_drop or 0.0) >= params.backward_drift_min_drop:  # ... but the tenting wall's pull
                 return _contact_found(state, obs, "the tip fell back along the needle as its look changed")
+            # below the lowering's first drift (27 of 30 first forward drifts came with the tip on the tissue) a
+            # backward one is lifted off too: re-aligned in place there, 33 um below it, a paper campaign's tip
+            # (session 32, trial 19) was dragged through both walls of the vein
+            if z < state.first_drift_z:
+                return _lift_off(state, obs, z, params)
             state = _enter(state, Phase.ALIGN, obs.t, "drift", servo=restart_reference(state.servo))
             return _servo_move(state, obs, median, params)
         if state.drift_z is None or z <= state.drift_z - params.redrift_depth_m:
