@@ -39,7 +39,7 @@ def test_one_training_step_reduces_the_loss_on_its_batch():
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
     assert losses[-1] < losses[0]
 
 
