@@ -36,14 +36,20 @@ def test_minimum_jerk_profile():
     assert np.all(np.diff([min_jerk(x) for x in s]) >= 0)
 
 
-@pytest.mark.slow
-def test_assisted_trial_reacts_to_truth_with_human_delays(tmp_path):
+def _prepositioned():
+    """The default eye with a simulated goal click, the needle brought above it by the operator."""
     sc = load_scenario(None)
     world = SimWorld(sc.with_seed(sc.seed))
     world.step(0.1)
     rng = np.random.default_rng(0)
     target, goal = simulated_click(world, rng)
     operator_preposition(world, target, rng, (0.4e-3, 1.0e-3))
+    return world, rng, target, goal
+
+
+@pytest.mark.slow
+def test_assisted_trial_reacts_to_truth_with_human_delays(tmp_path):
+    world, rng, target, goal = _prepositioned()
     model = for_mode("assisted")
     r = run_operator_trial(world, model, goal, 0, rng, target_m=target)
     assert r["outcome"] == "hold" and r["mode"] == "assisted"
@@ -66,12 +72,7 @@ def test_assisted_trial_reacts_to_truth_with_human_delays(tmp_path):
 def test_the_operator_backs_a_needle_left_in_the_tissue_out_along_itself_before_moving_on():
     """Session 32: after a stop 0.4 mm down, the jog to the next site went straight through the tissue and
     cut an artery (the next trial began with the tip on the tissue)."""
-    sc = load_scenario(None)
-    world = SimWorld(sc.with_seed(sc.seed))
-    world.step(0.1)
-    rng = np.random.default_rng(0)
-    target, _ = simulated_click(world, rng)
-    operator_preposition(world, target, rng, (0.4e-3, 1.0e-3))
+    world, rng, _, _ = _prepositioned()
     q = world.robot.q_true.copy()
     tip = world.kin.tip_pose(q).translation
     deep = world.eye.surface_z(tip[:2]) - 0.3e-3 - tip[2]  # straight down, 0.3 mm into the tissue
