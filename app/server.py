@@ -519,7 +519,7 @@ ESTOP_KEY_HTML = (
 NOTIFY = {"contact": ("Contact", "blue"), "puncture": ("Puncture", "violet"), "hold": ("Hold", "green"),
           "aborted": ("Aborted", "red"), "estop": ("E-STOP", "red"), "retracted": ("Retracted", "gray"),
           "withdrawn": ("Needle withdrawn", "orange"), "retry": ("Insertion retried", "orange"),
-          "decoy": ("Tip look-alike left out", "yellow"),
+          "decoy": ("Tip look-alike left out", "yellow"), "graze": ("Tip lifted off the tissue", "orange"),
           "dead reckoning": ("Tip dead-reckoned beside a look-alike", "yellow")}
 
 

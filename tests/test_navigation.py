@@ -608,3 +608,29 @@ def test_a_look_alike_found_near_the_goal_aborts_asking_for_another_goal():
     far = started(goal=(320.0, 240.0))
     far, _ = nav.step(far, obs(0.1, px=(330.0, 240.0), decoy_px=(340.0, 240.0)), P)  # 20 px: left out, go on
     assert far.phase is Phase.ALIGN
+
+
+def test_a_first_alignment_dragging_the_tip_on_the_tissue_lifts_it_then_servos_on_and_stops_after_the_last_lift():
+    s = started(goal=(300.0, 240.0))
+    s, c = nav.step(s, obs(0.1, graze=True), P)
+    assert s.phase is Phase.ALIGN and s.event == "graze" and s.lifting and s.graze_lifts == 1
+    assert "dragged on the tissue" in s.message
+    assert c.motion == "move" and np.allclose(c.waypoint, [0.0, 0.0, 1e-3 + P.graze_lift_m])
+    s, c = nav.step(s, obs(0.2, xyz=(0.0, 0.0, 1.05e-3), graze=True, motion_done=False), P)  # lifting: nothing new
+    assert s.lifting and s.graze_lifts == 1 and c.motion == "none"
+    s, c = run(s, [obs(0.3 + 0.1 * k, xyz=(0.0, 0.0, 1.1e-3)) for k in range(3)])  # off the tissue: servo on
+    assert s.phase is Phase.ALIGN and not s.lifting and c[-1].motion == "move" and c[-1].waypoint[0] < 0
+    for k in range(2, P.max_graze_lifts + 1):
+        s = dataclasses.replace(s, lifting=False)
+        s, c = nav.step(s, obs(1.0 + k, graze=True), P)
+        assert s.graze_lifts == k and s.lifting
+    s = dataclasses.replace(s, lifting=False)
+    s, c = nav.step(s, obs(9.0, graze=True), P)
+    assert s.phase is Phase.ABORTED and c.motion == "stop" and "still drags on the tissue" in s.message
+    assert nav.step(ready(), obs(10.0, request="start"), P)[0].graze_lifts == 0  # a new Start counts again
+
+
+def test_the_graze_cue_is_not_acted_on_once_lowering_began():
+    s, _ = lowering()
+    s, c = nav.step(s, obs(0.5, graze=True), P)
+    assert s.phase is Phase.LOWER and s.graze_lifts == 0

@@ -6,7 +6,7 @@ back along the needle and stays there, not on a glitch or a tip that keeps up.""
 import numpy as np
 import pytest
 
-from rvc.perception.tip_motion import TipRetreat, UnexplainedTipMotion
+from rvc.perception.tip_motion import GrazeWatch, TipRetreat, UnexplainedTipMotion
 from rvc.types import TipEstimate
 
 J = 136e3 * np.eye(2)  # px per m of robot XY (136 px/mm)
@@ -205,3 +205,40 @@ def test_the_tracker_losing_a_well_tracked_tip_is_the_puncture():
     assert not any(r.fired for r in _insert_confidence(TipRetreat(), [0.85] * 40 + [0.5] * 10))  # not half
     with pytest.raises(ValueError, match="tip-retreat"):
         TipRetreat(faded_ratio=1.5)
+
+
+def _servo(watch, n, skid_px=0.0, noise=0.8, seed=0, glitch_px=None):
+    """Frames of an XY alignment moving the robot 3 um a frame along X (0.4 px at 136 px/mm); a
+    grazing tip sticks and springs ``skid_px`` back and forth across the motion every 4 frames, a
+    glitching tracker jumps ``glitch_px`` off on every other frame."""
+    rng = np.random.default_rng(seed)
+    fired = []
+    for i in range(n):
+        xyz = np.array([3e-6 * i, 0.0, 1e-3])
+        u, v = 320.0 + J[0, 0] * xyz[0] + rng.normal(0, noise), 240.0 + rng.normal(0, noise)
+        v += skid_px * ((i // 4) % 2)
+        if glitch_px is not None and i % 2:
+            u += glitch_px
+        fired.append(watch.update(TipEstimate(u, v, 0.9, i / 30), xyz, J))
+    return fired
+
+
+def test_graze_watch_is_quiet_while_the_tip_follows_the_robot_and_fires_on_a_dragged_tip():
+    assert not any(_servo(GrazeWatch(), 120))
+    fired = _servo(GrazeWatch(), 120, skid_px=15.0)
+    assert any(fired) and fired.index(True) < 45  # within 1.5 s of skidding
+
+
+def test_graze_watch_ignores_tracker_glitches_and_doubtful_frames_and_restarts_on_reset():
+    assert not any(_servo(GrazeWatch(), 120, glitch_px=30.0))  # beyond max_jump_px: the tracker, not the tip
+    w = GrazeWatch()
+    _servo(w, 20, skid_px=15.0)
+    w.reset()
+    assert not w.update(TipEstimate(320.0, 240.0, 0.9, 0.0), np.zeros(3), J)
+    assert not any(w.update(TipEstimate(320.0 + 15 * (i % 2), 240.0, 0.2, i / 30), np.zeros(3), J) for i in range(60))
+
+
+def test_graze_watch_rejects_bad_parameters():
+    for bad in (dict(threshold_px=0.0), dict(threshold_px=25.0), dict(count=40), dict(gap=0), dict(min_confidence=1.0)):
+        with pytest.raises(ValueError, match="graze-watch"):
+            GrazeWatch(**bad)

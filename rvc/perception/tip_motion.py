@@ -22,6 +22,13 @@ tracker at camera rate and the encoders.
   (A cue from the tip springing *forward* when the wall gives was tried and dropped:
   the tracker's scatter during the insertion, 3-5 px, is as large as the 1.5-4 px
   spring.)
+- Grazing.  Servoed in XY at constant height toward a goal where the tissue rises (the
+  eye cup's slope, a vessel), the tip catches on the tissue and is dragged in stick-slip:
+  it sticks, bends, and springs tens of pixels at a time while the robot moves a few.
+  :class:`GrazeWatch` counts the frames of the first alignment whose tip motion over the
+  last few frames the robot's XY travel does not explain, and fires when many in a
+  second do; the navigation then lifts the needle off (paper, "Navigation Logic": the
+  alignment assumes the tip clear of the tissue).
 """
 
 from __future__ import annotations
@@ -74,6 +81,46 @@ class UnexplainedTipMotion:
         motion = float(np.linalg.norm(rest))
         self._run = self._run + 1 if self.threshold_px <= motion < self.max_jump_px else 0
         return MotionReading(motion, self._run >= self.consecutive)
+
+
+class GrazeWatch:
+    """The grazing cue of the module docstring: each confident frame compares the median tip pixel
+    of its last ``k`` frames with that of the ``k`` ending ``gap`` frames earlier, minus the robot's XY
+    travel between them through the Jacobian; a frame with ``threshold_px`` to ``max_jump_px`` of that
+    left is a skid (more is a tracker glitch), and ``count`` skids among the last ``window`` frames fire.
+
+    Parameters from replays of the first alignments recorded in campaigns (throwaway scripts, session
+    33: `rvc trials --eyes 4|8 --per-eye 6 --jobs 2`): the paper protocol's trial 12 dragged its tip
+    on the retina for 8.7 s (the true tip springing 20-25 px back and forth, 44 um of bend) with 23 of
+    30 frames at 5-20 px, and the insertion that followed cut into the retina; first alignments in
+    free space had at most 5 of 30 (the tracker's scatter, its jumps of 24-36 px to a look-alike
+    beyond the cap)."""
+
+    def __init__(self, threshold_px: float = 5.0, max_jump_px: float = 20.0, k: int = 3, gap: int = 6,
+                 window: int = 30, count: int = 12, min_confidence: float = 0.5):
+        if (not 0 < threshold_px < max_jump_px or k < 1 or gap < 1 or not 1 <= count <= window
+                or not 0 <= min_confidence < 1):
+            raise ValueError(f"bad graze-watch parameters: threshold_px={threshold_px}, max_jump_px={max_jump_px}, "
+                             f"k={k}, gap={gap}, window={window}, count={count}, min_confidence={min_confidence}")
+        self.threshold_px, self.max_jump_px, self.k, self.gap = threshold_px, max_jump_px, k, gap
+        self.window, self.count, self.min_confidence = window, count, min_confidence
+        self.reset()
+
+    def reset(self) -> None:
+        self._frames: deque = deque(maxlen=self.k + self.gap)  # (tip px, robot xyz) of the latest frames
+        self._skids: deque = deque(maxlen=self.window)  # per frame: a skid or not
+
+    def update(self, tip: TipEstimate | None, tip_xyz, J: np.ndarray) -> bool:
+        """Add a frame (``tip_xyz`` the kinematic tip, ``J`` px per m of robot XY); True: fired."""
+        confident = tip is not None and tip.confidence >= self.min_confidence
+        self._frames.append((np.array([tip.u, tip.v]), np.asarray(tip_xyz, float).copy()) if confident else None)
+        frames = list(self._frames)
+        skid = False
+        if len(frames) == self.k + self.gap and all(f is not None for f in frames[:self.k] + frames[-self.k:]):
+            rest = float(np.linalg.norm(_unexplained(frames[-self.k:], frames[:self.k], J)))
+            skid = self.threshold_px <= rest < self.max_jump_px
+        self._skids.append(skid)
+        return sum(self._skids) >= self.count
 
 
 def _unexplained(now, ref, J) -> np.ndarray:

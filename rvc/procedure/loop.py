@@ -35,7 +35,7 @@ from rvc.perception.focus_watch import FocusWatch
 from rvc.perception.tip_cover import tip_cover
 from rvc.perception.retina_motion import RetinaMotion, image_jump_px
 from rvc.perception.tip_odometry import TipOdometry
-from rvc.perception.tip_motion import CONTACT_WINDOW_M, TipRetreat, UnexplainedTipMotion
+from rvc.perception.tip_motion import CONTACT_WINDOW_M, GrazeWatch, TipRetreat, UnexplainedTipMotion
 from rvc.procedure import navigation as nav
 from rvc.procedure.safety import SafetyLimits, SafetyMonitor
 from rvc.robot.kinematics import SherKinematics
@@ -72,6 +72,7 @@ class ProcedureLoop:
         self.slide_detector = UnexplainedTipMotion(self.params.contact_slide_px, window_m=CONTACT_WINDOW_M)
         self.retreat_detector = TipRetreat(self.params.puncture_retreat_px)
         self.decoy_watch = StaticDecoyWatch()
+        self.graze_watch = GrazeWatch()
         self.tip_odometry = TipOdometry()  # the tip dead-reckoned beside a look-alike by the goal
         self.focus_watch = FocusWatch()  # the needle in the tissue: against the insertion's first frames
         self.approach_watch = FocusWatch()  # approaching it (lowering to contact): against the lowering's first frames
@@ -342,6 +343,7 @@ class ProcedureLoop:
         pose_frame = self.kin.tip_pose(q_frame)
         decoy = self._watch_decoys(tip, pose_frame.translation, frame.t)
         tip, decoy = self._dead_reckon(tip, decoy, pose_frame.translation, frame.t)
+        graze = self._watch_graze(tip, pose_frame.translation)
         self._slide = self.slide_detector.update(tip, pose_frame.translation, self.state.servo.J,
                                                  self.state.lower_start_z - pose_frame.translation[2]) if (
             self.state.contact_armed and phase is nav.Phase.LOWER) else None
@@ -362,7 +364,7 @@ class ProcedureLoop:
             motion_done=self._motion_done(), request=request, goal_shift_px=self._goal_shift,
             focus_change=None if self._focus is None else self._focus.change,
             eye_moved=bool(self._focus is not None and self._focus.fired), decoy_px=decoy,
-            tip_reckoned=self._reckoning())
+            tip_reckoned=self._reckoning(), graze=graze)
         self.state, cmd = nav.step(self.state, obs, p)
         self._solve_ms = None
         try:
@@ -388,6 +390,16 @@ class ProcedureLoop:
             self.events.append((t, "decoy", f"a static look-alike of the tip at ({u:.0f}, {v:.0f}) px: left out"))
             return u, v
         return None
+
+    def _watch_graze(self, tip: TipEstimate, tip_xyz) -> bool:
+        """The first alignment, once the Jacobian is learnt, servoing on the tracked tip: is it dragged
+        on the tissue (:class:`rvc.perception.tip_motion.GrazeWatch`)?"""
+        st = self.state
+        if (st.phase is not nav.Phase.ALIGN or st.contact_armed or st.lifting or st.servo.updates < 2 or self._cover
+                or self._reckoning()):
+            self.graze_watch.reset()
+            return False
+        return self.graze_watch.update(tip, tip_xyz, st.servo.J)
 
     def _reckoning(self) -> bool:
         """The tip is dead-reckoned now (the alignment and the lowering beside a look-alike by the goal)."""

@@ -164,11 +164,17 @@ class ProcedureParams:
     # campaigns re-alignments took 1.5 s (median), 6.6 s (p90); the longer ones servoed XY with the tip held
     # by tissue and ended in artery cuts, double punctures and 150 s timeouts
     realign_limit_s: float = 15.0
+    # the first alignment's tip dragged on the tissue (rvc.perception.tip_motion.GrazeWatch): lift this far and
+    # servo on, this many times at most, then stop (the paper protocol's trial 12 of session 32 dragged it on the
+    # retina for 8.7 s, 44 um of bend, and the insertion that followed cut into the retina)
+    graze_lift_m: float = 100e-6
+    max_graze_lifts: int = 3
     retract_m: float = 0.5e-3
     rcm_distance_m: float = 0.02  # virtual RCM this far up the tool axis (paper's experiments)
 
     def __post_init__(self):
-        positive = [f.name for f in dataclasses.fields(self) if f.name not in ("mpc", "insertion_retries")]
+        counts = ("insertion_retries", "max_graze_lifts")
+        positive = [f.name for f in dataclasses.fields(self) if f.name != "mpc" and f.name not in counts]
         for name in positive:
             value = getattr(self, name)
             if not np.isfinite(value) or value <= 0:
@@ -181,8 +187,10 @@ class ProcedureParams:
             raise ValueError(f"min_servo_gain must be at most 1, got {self.min_servo_gain!r}")
         if int(self.settle_frames) != self.settle_frames or int(self.n_traj) != self.n_traj:
             raise ValueError("settle_frames and n_traj must be integers")
-        if int(self.insertion_retries) != self.insertion_retries or self.insertion_retries < 0:
-            raise ValueError(f"insertion_retries must be an integer >= 0, got {self.insertion_retries!r}")
+        for name in counts:
+            value = getattr(self, name)
+            if int(value) != value or value < 0:
+                raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
 
     @property
     def servo(self) -> ServoParams:
@@ -210,6 +218,7 @@ class Observation:
     eye_moved: bool = False  # the focus watch fired: the eye moves under the needle (focus_watch.py)
     decoy_px: tuple[float, float] | None = None  # a static look-alike of the tip found on this frame (decoy_watch.py)
     tip_reckoned: bool = False  # the tip is dead-reckoned beside a look-alike (tip_odometry.py): it shows no slide
+    graze: bool = False  # the first alignment's tip skids against the robot's motion: dragged on the tissue (tip_motion.py)
 
 
 @dataclass(frozen=True)
@@ -249,6 +258,7 @@ class NavState:
     probe: tuple = ()  # ((robot x, y), settled tip px) where the Jacobian probe started and after each move
     insert_from: tuple | None = None  # (tip px, kinematic tip xyz) at the insertion's first confident frame
     retries: int = 0  # insertions retried after a cap with the tip free
+    graze_lifts: int = 0  # lifts of the first alignment's tip off the tissue it was dragged on
     start_xy: tuple[float, float] | None = None  # kinematic tip XY at Start (the servo's travel is bounded from it)
     rearm: bool = False  # the next lowering takes a new NCC template (after a retry)
     message: str = ""
@@ -337,7 +347,7 @@ def step(state: NavState, obs: Observation, params: ProcedureParams) -> tuple[Na
         if state.phase is not Phase.READY:
             why = "a procedure is already running" if state.phase in ACTIVE else "set the goal and the RCM point first"
             return dataclasses.replace(state, message=f"start refused: {why}"), Command()
-        state = _enter(state, Phase.ALIGN, obs.t, "start", started_t=obs.t, tip_seen_t=obs.t, message="", retries=0,
+        state = _enter(state, Phase.ALIGN, obs.t, "start", started_t=obs.t, tip_seen_t=obs.t, message="", retries=0, graze_lifts=0,
                        start_xy=(float(obs.tip_xyz[0]), float(obs.tip_xyz[1])),
                        rearm=False, insert_from=None,
                        servo=restart_reference(state.servo), recent_px=(), contact_armed=False,
@@ -413,6 +423,8 @@ def _align(state: NavState, obs: Observation, params: ProcedureParams):
         state = dataclasses.replace(state, lifting=False, recent_px=())
     elif state.contact_armed and obs.contact and not state.rearm:  # contact while re-aligning during the lowering
         return _contact_found(state, obs, "NCC drop")
+    elif obs.graze and not state.contact_armed:
+        return _graze_lift(state, obs, params)
     px, stop = _servoing_tip(state, obs, params)
     if stop:
         return stop
@@ -449,6 +461,20 @@ def _align(state: NavState, obs: Observation, params: ProcedureParams):
         return _move(state, obs.tip_xyz - np.array([0, 0, params.eta_m]), params.lower_speed_m_s,
                      start_contact=start_contact, restart_slide=True)
     return _servo_move(_damped(state, goal - median, params), obs, median, params)
+
+
+def _graze_lift(state: NavState, obs: Observation, params: ProcedureParams):
+    """The first alignment's tip is dragged on the tissue: up ``graze_lift_m`` and servo on from there;
+    after ``max_graze_lifts`` a stop (the tissue rises toward the goal faster than lifts clear it)."""
+    if state.graze_lifts >= params.max_graze_lifts:
+        return abort(state, obs.t, f"the tip still drags on the tissue after {state.graze_lifts} lifts of "
+                                   f"{params.graze_lift_m * 1e6:.0f} um: bring the needle higher above the retina "
+                                   "and start again")
+    why = (f"the tip skids against the robot's motion: dragged on the tissue, lifted "
+           f"{params.graze_lift_m * 1e6:.0f} um")
+    state = _enter(state, Phase.ALIGN, obs.t, "graze", message=why, lifting=True, graze_lifts=state.graze_lifts + 1,
+                   servo_gain=state.servo_gain, settled_err=state.settled_err)
+    return _move(state, obs.tip_xyz + np.array([0, 0, params.graze_lift_m]), params.lower_speed_m_s)
 
 
 def _probe(state: NavState, obs: Observation, px: np.ndarray, params: ProcedureParams):
