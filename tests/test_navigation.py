@@ -555,6 +555,32 @@ def test_a_probe_cut_short_by_a_stop_starts_over_at_the_next_start():
     np.testing.assert_allclose(moves, [[P.probe_step_m, 0, 0], [0, P.probe_step_m, 0]], atol=1e-12)
 
 
+def test_a_probe_move_cut_short_while_the_tip_was_unseen_is_made_again_before_its_point_is_taken():
+    """A tilted campaign's trial 6 (session 33): the tip unseen for a frame stopped the X move 5 um
+    into it, the probe took its point there anyway, and stopped on "did not follow the probe moves
+    (1 and 59 px"."""
+    J_true = np.diag([150e3, -150e3])
+    tip = lambda xyz: tuple(np.array([320.0, 240.0]) + J_true @ np.asarray(xyz)[:2])
+    s = nav.set_rcm(nav.set_goal(NavState(), (400.0, 100.0)), [0.0, 0.0, 0.02])
+    s, _ = nav.step(s, obs(0.0, request="start"), P)
+    here = (0.0, 0.0, 1e-3)
+    s, cmds = run(s, [obs(0.1 * k, px=tip(here), xyz=here) for k in range(1, 3)])
+    assert cmds[-1].motion == "move" and np.allclose(cmds[-1].waypoint, [P.probe_step_m, 0, 1e-3])
+    nearly = (5e-6, 0.0, 1e-3)  # the move stopped 5 um in: the tip unseen
+    s, c = nav.step(s, obs(0.3, px=None, xyz=nearly), P)
+    assert c.motion == "stop" and "tip not seen" in s.message
+    s, cmds = run(s, [obs(0.4 + 0.1 * k, px=tip(nearly), xyz=nearly) for k in range(3)])
+    assert len(s.probe) == 1 and cmds[-1].motion == "move"
+    np.testing.assert_allclose(cmds[-1].waypoint, [P.probe_step_m, 0, 1e-3], atol=1e-12)  # the X move again
+    xyz, t = cmds[-1].waypoint, 0.7
+    while len(s.probe) < nav.PROBE_POINTS and t < 3.0:  # the X move made, then the Y move
+        t += 0.1
+        s, c = nav.step(s, obs(t, px=tip(xyz), xyz=tuple(xyz)), P)
+        xyz = c.waypoint if c.motion == "move" else xyz
+    assert s.phase is Phase.ALIGN and s.servo.updates == 1
+    np.testing.assert_allclose(s.servo.J, J_true, rtol=1e-6)
+
+
 def test_a_probe_with_small_tip_motion_leaves_the_prior_to_broyden():
     """7 px per 300 um move: the needle (a low magnification), but too little motion for the
     finite differences; the alignment goes on from the prior."""

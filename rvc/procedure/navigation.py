@@ -486,12 +486,16 @@ def _probe(state: NavState, obs: Observation, px: np.ndarray, params: ProcedureP
     state, median = _settled_px(state, obs, px, params)
     if median is None:
         return state, Command()
+    if state.probe:  # settled after a probe move: made, or cut short (a stop while the tip was unseen)?
+        target = np.r_[state.probe[-1][0], obs.tip_xyz[2]] + _probe_step(len(state.probe), params)
+        if np.linalg.norm(target[:2] - obs.tip_xyz[:2]) > params.probe_step_m / 2:
+            return _move(dataclasses.replace(state, message="probe moves: learning the image Jacobian"), target,
+                         params.align_speed_m_s)
     probe = state.probe + (((float(obs.tip_xyz[0]), float(obs.tip_xyz[1])), (float(median[0]), float(median[1]))),)
     state = dataclasses.replace(state, probe=probe)
     if len(probe) < PROBE_POINTS:
-        step = params.probe_step_m * (np.array([1.0, 0, 0]) if len(probe) == 1 else np.array([0, 1.0, 0]))
         return _move(dataclasses.replace(state, message="probe moves: learning the image Jacobian"),
-                     obs.tip_xyz + step, params.align_speed_m_s)
+                     obs.tip_xyz + _probe_step(len(probe), params), params.align_speed_m_s)
     moved = np.linalg.norm(np.diff([p[1] for p in probe], axis=0), axis=1)
     if moved.min() < params.probe_min_image_px:
         return abort(state, obs.t, f"the tip seen did not follow the probe moves ({moved[0]:.0f} and {moved[1]:.0f} px "
@@ -499,6 +503,11 @@ def _probe(state: NavState, obs: Observation, px: np.ndarray, params: ProcedureP
                                    "needle (out of focus far above the retina?); bring it down near the retina and "
                                    "start again")
     return dataclasses.replace(state, message="", servo=probe_jacobian(state.servo, probe, params.servo)), None
+
+
+def _probe_step(points: int, params: ProcedureParams) -> np.ndarray:
+    """The probe move after ``points`` settled probe points: along robot X after the first, Y after the second."""
+    return params.probe_step_m * (np.array([1.0, 0, 0]) if points == 1 else np.array([0, 1.0, 0]))
 
 
 def _damped(state: NavState, err: np.ndarray, params: ProcedureParams) -> NavState:
