@@ -231,6 +231,9 @@ def test_graze_watch_is_quiet_while_the_tip_follows_the_robot_and_fires_on_a_dra
 
 def test_graze_watch_ignores_tracker_glitches_and_doubtful_frames_and_restarts_on_reset():
     assert not any(_servo(GrazeWatch(), 120, glitch_px=30.0))  # beyond max_jump_px: the tracker, not the tip
+    still = GrazeWatch()  # an estimate held on a static look-alike while the robot moves: decoy_watch's case
+    assert not any(still.update(TipEstimate(320.0, 240.0, 0.9, i / 30), np.array([20e-6 * i, 0.0, 1e-3]), J)
+                   for i in range(120))
     w = GrazeWatch()
     _servo(w, 20, skid_px=15.0)
     w.reset()

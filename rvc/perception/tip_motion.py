@@ -87,14 +87,16 @@ class GrazeWatch:
     """The grazing cue of the module docstring: each confident frame compares the median tip pixel
     of its last ``k`` frames with that of the ``k`` ending ``gap`` frames earlier, minus the robot's XY
     travel between them through the Jacobian; a frame with ``threshold_px`` to ``max_jump_px`` of that
-    left is a skid (more is a tracker glitch), and ``count`` skids among the last ``window`` frames fire.
+    left is a skid (more is a tracker glitch) if the estimate itself moved ``threshold_px`` or more (one
+    that stays put while the robot moves is a static look-alike: rvc.perception.decoy_watch), and
+    ``count`` skids among the last ``window`` frames fire.
 
     Parameters from replays of the first alignments recorded in campaigns (throwaway scripts, session
     33: `rvc trials --eyes 4|8 --per-eye 6 --jobs 2`): the paper protocol's trial 12 dragged its tip
     on the retina for 8.7 s (the true tip springing 20-25 px back and forth, 44 um of bend) with 23 of
-    30 frames at 5-20 px, and the insertion that followed cut into the retina; first alignments in
-    free space had at most 5 of 30 (the tracker's scatter, its jumps of 24-36 px to a look-alike
-    beyond the cap)."""
+    30 frames at 5-20 px (21 with the estimate's own motion 5 px or more), and the insertion that followed
+    cut into the retina; first alignments in free space had at most 8 of 30 (the tracker's scatter, its
+    jumps of 24-36 px to a look-alike beyond the cap)."""
 
     def __init__(self, threshold_px: float = 5.0, max_jump_px: float = 20.0, k: int = 3, gap: int = 6,
                  window: int = 30, count: int = 12, min_confidence: float = 0.5):
@@ -118,7 +120,9 @@ class GrazeWatch:
         skid = False
         if len(frames) == self.k + self.gap and all(f is not None for f in frames[:self.k] + frames[-self.k:]):
             rest = float(np.linalg.norm(_unexplained(frames[-self.k:], frames[:self.k], J)))
-            skid = self.threshold_px <= rest < self.max_jump_px
+            moved = float(np.linalg.norm(np.median([f[0] for f in frames[-self.k:]], axis=0)
+                                         - np.median([f[0] for f in frames[:self.k]], axis=0)))
+            skid = self.threshold_px <= rest < self.max_jump_px and moved >= self.threshold_px
         self._skids.append(skid)
         return sum(self._skids) >= self.count
 
