@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from rvc.config import load_scenario
+from rvc.perception.tip_motion import GrazeWatch
 from rvc.sim.oracles import OracleContactDetector, OraclePunctureDetector, OracleTipDetector
 from rvc.trials.campaign import run_eye, summarize, write_campaign
 from rvc.trials.report import write_report
@@ -238,3 +239,17 @@ def test_a_realignment_during_the_lowering_restarts_the_tip_slide_cue(monkeypatc
     world.step(0.05)
     loop.frame_cycle()
     assert len(loop.slide_detector._frames) == 0
+
+
+@pytest.mark.slow
+def test_a_first_alignment_that_drags_the_tip_on_the_retina_lifts_it_off_and_holds_in_the_lumen(monkeypatch):
+    """Eye 2's first site with MPC (the paper protocol's trial 12): the retina rises toward the goal, and
+    servoed at constant height the tip caught on it and was dragged in stick-slip until the insertion cut
+    into the retina (session 32).  With the grazing watch the tip is lifted off and the site holds."""
+    (t,) = run_eye(load_scenario(), eye=2, per_eye=1, mpc_from=0, detectors=oracle_detectors)
+    events = [e for _, e, _ in t["events"]]
+    assert "graze" in events and events.index("graze") < events.index("aligned")
+    assert t["outcome"] == "hold" and t["in_lumen"] and not t["damage"] and not t["double_puncture"], t["message"]
+    monkeypatch.setattr(GrazeWatch, "update", lambda self, *a: False)
+    (blind,) = run_eye(load_scenario(), eye=2, per_eye=1, mpc_from=0, detectors=oracle_detectors)
+    assert "cut into the retina" in blind["damage"]
