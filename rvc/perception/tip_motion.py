@@ -119,20 +119,25 @@ class GrazeWatch:
         frames = list(self._frames)
         skid = False
         if len(frames) == self.k + self.gap and all(f is not None for f in frames[:self.k] + frames[-self.k:]):
-            rest = float(np.linalg.norm(_unexplained(frames[-self.k:], frames[:self.k], J)))
-            moved = float(np.linalg.norm(np.median([f[0] for f in frames[-self.k:]], axis=0)
-                                         - np.median([f[0] for f in frames[:self.k]], axis=0)))
-            skid = self.threshold_px <= rest < self.max_jump_px and moved >= self.threshold_px
+            moved, explained = _image_motion(frames[-self.k:], frames[:self.k], J)
+            rest = float(np.linalg.norm(moved - explained))
+            skid = self.threshold_px <= rest < self.max_jump_px and float(np.linalg.norm(moved)) >= self.threshold_px
         self._skids.append(skid)
         return sum(self._skids) >= self.count
 
 
-def _unexplained(now, ref, J) -> np.ndarray:
+def _image_motion(now, ref, J) -> tuple[np.ndarray, np.ndarray]:
     """Image motion (px) of the tip from frames ``ref`` to ``now`` ((tip px, robot xyz, ...) each;
-    medians of both over the same frames) that the robot's XY travel through ``J`` does not explain."""
+    medians of both over the same frames), and the part of it the robot's XY travel through ``J`` explains."""
     px_ref, px_now = np.median([f[0] for f in ref], axis=0), np.median([f[0] for f in now], axis=0)
     xy_ref, xy_now = np.median([f[1][:2] for f in ref], axis=0), np.median([f[1][:2] for f in now], axis=0)
-    return px_now - px_ref - np.asarray(J, float) @ (xy_now - xy_ref)
+    return px_now - px_ref, np.asarray(J, float) @ (xy_now - xy_ref)
+
+
+def _unexplained(now, ref, J) -> np.ndarray:
+    """The image motion of :func:`_image_motion` that the robot's XY travel does not explain."""
+    moved, explained = _image_motion(now, ref, J)
+    return moved - explained
 
 
 @dataclass(frozen=True)

@@ -383,7 +383,7 @@ class ProcedureLoop:
         that stays put while the robot moves the needle is a retinal look-alike, masked from then on.
         Returns the one found on this frame (image px), if any."""
         st = self.state
-        if st.phase is not nav.Phase.ALIGN or st.contact_armed or st.lifting or st.servo.updates < 2 or self._cover:
+        if not self._first_alignment_watched():
             self.decoy_watch.pause()
         elif self.decoy_watch.update(tip, tip_xyz, st.servo.J, self._retina_M):
             u, v, _ = self.decoy_watch.excluded(self._retina_M)[-1]
@@ -394,12 +394,17 @@ class ProcedureLoop:
     def _watch_graze(self, tip: TipEstimate, tip_xyz) -> bool:
         """The first alignment, once the Jacobian is learnt, servoing on the tracked tip: is it dragged
         on the tissue (:class:`rvc.perception.tip_motion.GrazeWatch`)?"""
-        st = self.state
-        if (st.phase is not nav.Phase.ALIGN or st.contact_armed or st.lifting or st.servo.updates < 2 or self._cover
-                or self._reckoning()):
+        if not self._first_alignment_watched() or self._reckoning():
             self.graze_watch.reset()
             return False
-        return self.graze_watch.update(tip, tip_xyz, st.servo.J)
+        return self.graze_watch.update(tip, tip_xyz, self.state.servo.J)
+
+    def _first_alignment_watched(self) -> bool:
+        """The first alignment servoing, its Jacobian learnt (not the probe's prior), the tip not covered:
+        where the look-alike and grazing watches judge the tip's motion against the robot's."""
+        st = self.state
+        return (st.phase is nav.Phase.ALIGN and not st.contact_armed and not st.lifting and st.servo.updates >= 2
+                and not self._cover)
 
     def _reckoning(self) -> bool:
         """The tip is dead-reckoned now (the alignment and the lowering beside a look-alike by the goal)."""

@@ -347,8 +347,8 @@ def step(state: NavState, obs: Observation, params: ProcedureParams) -> tuple[Na
         if state.phase is not Phase.READY:
             why = "a procedure is already running" if state.phase in ACTIVE else "set the goal and the RCM point first"
             return dataclasses.replace(state, message=f"start refused: {why}"), Command()
-        state = _enter(state, Phase.ALIGN, obs.t, "start", started_t=obs.t, tip_seen_t=obs.t, message="", retries=0, graze_lifts=0,
-                       start_xy=(float(obs.tip_xyz[0]), float(obs.tip_xyz[1])),
+        state = _enter(state, Phase.ALIGN, obs.t, "start", started_t=obs.t, tip_seen_t=obs.t, message="", retries=0,
+                       graze_lifts=0, start_xy=(float(obs.tip_xyz[0]), float(obs.tip_xyz[1])),
                        rearm=False, insert_from=None,
                        servo=restart_reference(state.servo), recent_px=(), contact_armed=False,
                        drift_z=None, first_drift_z=None, lifting=False,
@@ -472,8 +472,7 @@ def _graze_lift(state: NavState, obs: Observation, params: ProcedureParams):
                                    "and start again")
     why = (f"the tip skids against the robot's motion: dragged on the tissue, lifted "
            f"{params.graze_lift_m * 1e6:.0f} um")
-    state = _enter(state, Phase.ALIGN, obs.t, "graze", message=why, lifting=True, graze_lifts=state.graze_lifts + 1,
-                   servo_gain=state.servo_gain, settled_err=state.settled_err)
+    state = dataclasses.replace(state, event="graze", message=why, lifting=True, graze_lifts=state.graze_lifts + 1)
     return _move(state, obs.tip_xyz + np.array([0, 0, params.graze_lift_m]), params.lower_speed_m_s)
 
 
