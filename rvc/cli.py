@@ -396,12 +396,14 @@ def _eval_contact(args) -> dict:
     curves = [drop_curve(s, card["template_px"], card["roi_px"]) for s in seqs]
     ncc = [first_detection(c, card["gamma"]) for c in curves]
     tip = TipDetector(reacquire_below=0.05, device=args.device)
-    slide_px = ProcedureParams().contact_slide_px
-    slide = [slide_detection(s, tip, slide_px) for s in seqs]
+    params = ProcedureParams()
+    slide_px, across_px = params.contact_slide_px, params.contact_slide_across_px
+    slide = [slide_detection(s, tip, slide_px, across_px) for s in seqs]
     either = [min((k for k in pair if k is not None), default=None) for pair in zip(ncc, slide)]
     result = {"kind": "contact", "roi_centre": "true tip pixel (the tip detector is scored by rvc eval tip)",
               "lowering_speed_mm_s": speed * 1e3, **score(curves, seqs, card["gamma"]),
-              "tip_slide": {"threshold_px": slide_px, "tip": "shipped tip network", **score_detections(slide, seqs)},
+              "tip_slide": {"threshold_px": slide_px, "across_px": across_px, "tip": "shipped tip network",
+                            **score_detections(slide, seqs)},
               "either": score_detections(either, seqs)}
     for name, r in (("NCC", result), ("tip slide", result["tip_slide"]), ("either (the procedure)", result["either"])):
         o = r["overshoot_um"] or {"mean": float("nan"), "max": float("nan")}

@@ -430,6 +430,14 @@ def test_mpc_lowering_queues_the_next_step_before_the_last_ends():
     assert [c.motion for c in cmds] == ["none"] * 3  # more than eta/2 still to go
     s, c = nav.step(s, obs(0.4, xyz=(0, 0, z_wp + 10e-6), motion_done=False), params)
     assert c.motion == "move" and c.waypoint[2] == pytest.approx(z_wp - params.eta_m)
+    # a plan that runs ahead of lower_speed_m_s (rest-to-rest plans queued mid-way start moving) waits: one eta
+    # step per eta / lower_speed_m_s seconds
+    z_wp = s.waypoint[2]
+    period = params.eta_m / params.lower_speed_m_s
+    s, c = nav.step(s, obs(0.4 + 0.5 * period, xyz=(0, 0, z_wp + 10e-6), motion_done=False), params)
+    assert c.motion == "none"
+    s, c = nav.step(s, obs(0.4 + period, xyz=(0, 0, z_wp + 10e-6), motion_done=False), params)
+    assert c.motion == "move" and c.waypoint[2] == pytest.approx(z_wp - params.eta_m)
 
 
 def test_mpc_lowering_goes_on_from_where_a_tip_unseen_stop_left_the_robot():

@@ -13,8 +13,11 @@ J = 136e3 * np.eye(2)  # px per m of robot XY (136 px/mm)
 DZ = 6.7e-6  # lowering per frame at 0.2 mm/s and 30 Hz
 
 
-def _lower(det, n, slide_per_frame_px=0.0, start_slide_at=None, xy_step_m=0.0, noise=0.4, seed=0):
-    """Frames of a lowering along -Z (plus an XY drift of the robot), the tip optionally sliding in +u."""
+def _lower(det, n, slide_per_frame_px=0.0, start_slide_at=None, xy_step_m=0.0, noise=0.4, seed=0,
+           slide_dir=(1.0, 0.0), heading=None, noise_v=None):
+    """Frames of a lowering along -Z (plus an XY drift of the robot in u), the tip optionally sliding along
+    ``slide_dir``; ``heading`` (the needle's image direction) is passed to the cue; ``noise_v`` the scatter in v
+    (default ``noise``)."""
     rng = np.random.default_rng(seed)
     xyz = np.array([0.0, 0.0, 1e-3])
     slid, out = 0.0, []
@@ -22,9 +25,9 @@ def _lower(det, n, slide_per_frame_px=0.0, start_slide_at=None, xy_step_m=0.0, n
         xyz = xyz + np.array([xy_step_m, 0.0, -DZ])
         if start_slide_at is not None and i >= start_slide_at:
             slid += slide_per_frame_px
-        u = 320.0 + J[0, 0] * xyz[0] + slid + rng.normal(0, noise)
-        tip = TipEstimate(u, 240.0 + rng.normal(0, noise), 0.9, i / 30)
-        out.append(det.update(tip, xyz, J, 1e-3 - xyz[2]))
+        u = 320.0 + J[0, 0] * xyz[0] + slid * slide_dir[0] + rng.normal(0, noise)
+        v = 240.0 + slid * slide_dir[1] + rng.normal(0, noise if noise_v is None else noise_v)
+        out.append(det.update(TipEstimate(u, v, 0.9, i / 30), xyz, J, 1e-3 - xyz[2], heading))
     return out
 
 
@@ -44,6 +47,20 @@ def test_fires_soon_after_the_tip_starts_sliding():
     assert readings[first].motion_px == pytest.approx(3.0, abs=1.5)
 
 
+def test_a_slide_across_the_needle_fires_before_one_along_it():
+    """The needle points along +u: a sideways skid of 1.6 px fires the across test (1.2 px), though under
+    the 2.5 px threshold; the same along the needle does not, nor does scatter along it of a blurred tip end."""
+    det = lambda: UnexplainedTipMotion(2.5, window_m=40e-6, across_px=1.2)  # noqa: E731
+    sideways = _lower(det(), 120, slide_per_frame_px=0.2, start_slide_at=60, slide_dir=(0.0, 1.0), heading=(1, 0))
+    first = next(i for i, r in enumerate(sideways) if r.fired)
+    assert 60 < first <= 60 + 14 and sideways[first].motion_px < 2.5
+    no_heading = _lower(det(), 120, slide_per_frame_px=0.2, start_slide_at=60, slide_dir=(0.0, 1.0))
+    assert not any(r.fired for r in no_heading[:first + 1])  # no heading: the 2.5 px test only
+    along = _lower(det(), 120, slide_per_frame_px=0.2, start_slide_at=60, heading=(1, 0))
+    assert not any(r.fired for r in along[:first + 1])
+    assert not any(r.fired for r in _lower(det(), 200, noise=0.9, noise_v=0.15, heading=(1, 0), seed=4))
+
+
 def test_ignores_low_confidence_frames_and_glitch_jumps():
     det = _contact()
     assert det.update(TipEstimate(1.0, 1.0, 0.1, 0.0), np.zeros(3), J, 0.0).motion_px is None
@@ -59,6 +76,8 @@ def test_rejects_bad_parameters():
         UnexplainedTipMotion(0.0, window_m=40e-6)
     with pytest.raises(ValueError, match="tip-motion"):
         UnexplainedTipMotion(9.0, window_m=40e-6, max_jump_px=8.0)
+    with pytest.raises(ValueError, match="across_px"):
+        UnexplainedTipMotion(2.0, window_m=40e-6, across_px=0.0)
 
 
 def test_an_xy_move_between_lowering_steps_is_explained_by_the_medians_of_the_same_frames():

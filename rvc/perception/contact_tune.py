@@ -38,13 +38,16 @@ def score(curves, sequences, gamma: float) -> dict:
     return {"gamma": gamma, **score_detections([first_detection(c, gamma) for c in curves], sequences)}
 
 
-def slide_detection(seq, tip_detector, threshold_px: float) -> int | None:
-    """First frame at which the tip-slide cue (rvc.perception.tip_motion) fires on ``tip_detector``'s
-    estimates; the sequences only lower along Z, so no XY travel is there to explain."""
-    cue = UnexplainedTipMotion(threshold_px, window_m=CONTACT_WINDOW_M)
+def slide_detection(seq, tip_detector, threshold_px: float, across_px: float | None = None) -> int | None:
+    """First frame at which the tip-slide cue (rvc.perception.tip_motion; ``across_px``: its test across the
+    needle, None: none) fires on ``tip_detector``'s estimates; the sequences only lower along Z, so no XY
+    travel is there to explain."""
+    cue = UnexplainedTipMotion(threshold_px, window_m=CONTACT_WINDOW_M, across_px=across_px)
     tip_detector.reset()
+    heading = None if across_px is None else seq.heading_px
     for i, frame in enumerate(seq.frames):
-        if cue.update(tip_detector.detect(frame), [0.0, 0.0, seq.z_m[i]], np.zeros((2, 2)), seq.z_m[0] - seq.z_m[i]).fired:
+        if cue.update(tip_detector.detect(frame), [0.0, 0.0, seq.z_m[i]], np.zeros((2, 2)), seq.z_m[0] - seq.z_m[i],
+                      heading).fired:
             return i
     return None
 

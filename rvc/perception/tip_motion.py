@@ -10,9 +10,13 @@ tracker at camera rate and the encoders.
   vessel's crown.  :class:`UnexplainedTipMotion` compares the median tip pixel of the
   last ``k`` frames with the median ``window_m`` of progress (lowering depth) earlier,
   minus the image motion the robot's XY travel explains through the Broyden Jacobian,
-  and fires when the rest reaches ``threshold_px`` on ``consecutive`` readings.  Larger
-  jumps than ``max_jump_px`` are detector glitches (a blurred needle, the shadow), and
-  frames below ``min_confidence`` are not used.
+  and fires when the rest reaches ``threshold_px`` on ``consecutive`` readings.  Given
+  the needle's image heading it also fires when the part of the rest across the needle
+  reaches ``across_px``: the tip network scatters half as much across the needle as
+  along it (where the tip ends is blurred; across, the shaft's edges are sharp), and
+  the tip pressed on a vessel skids sideways off its crown.  Larger jumps than
+  ``max_jump_px`` are detector glitches (a blurred needle, the shadow), and frames
+  below ``min_confidence`` are not used.
 - Puncture.  When the wall gives, the tip goes into the blood and the silver needle
   inside the vein is dimmed and tinted: the tracker's estimate falls back along the
   needle to where it enters the vessel, 4-15 px behind the tip, within a frame or two,
@@ -51,12 +55,14 @@ class MotionReading:
 
 class UnexplainedTipMotion:
     def __init__(self, threshold_px: float, window_m: float, k: int = 5, min_confidence: float = 0.6,
-                 max_jump_px: float = 8.0, consecutive: int = 2):
-        if (not 0 < threshold_px < max_jump_px or window_m <= 0 or k < 1 or consecutive < 1
-                or not 0 <= min_confidence < 1):
-            raise ValueError(f"bad tip-motion parameters: threshold_px={threshold_px}, window_m={window_m}, k={k}, "
-                             f"min_confidence={min_confidence}, max_jump_px={max_jump_px}, consecutive={consecutive}")
-        self.threshold_px, self.window_m, self.k = threshold_px, window_m, k
+                 max_jump_px: float = 8.0, consecutive: int = 2, across_px: float | None = None):
+        across_px = threshold_px if across_px is None else across_px
+        if (not 0 < threshold_px < max_jump_px or not 0 < across_px < max_jump_px or window_m <= 0 or k < 1
+                or consecutive < 1 or not 0 <= min_confidence < 1):
+            raise ValueError(f"bad tip-motion parameters: threshold_px={threshold_px}, across_px={across_px}, "
+                             f"window_m={window_m}, k={k}, min_confidence={min_confidence}, "
+                             f"max_jump_px={max_jump_px}, consecutive={consecutive}")
+        self.threshold_px, self.across_px, self.window_m, self.k = threshold_px, across_px, window_m, k
         self.min_confidence, self.max_jump_px, self.consecutive = min_confidence, max_jump_px, consecutive
         self._frames: deque = deque(maxlen=600)  # (tip px, robot xyz, progress) of confident frames
         self._run = 0  # readings in a row at or over the threshold
@@ -65,9 +71,11 @@ class UnexplainedTipMotion:
         self._frames.clear()
         self._run = 0
 
-    def update(self, tip: TipEstimate | None, tip_xyz, J: np.ndarray, progress_m: float) -> MotionReading:
+    def update(self, tip: TipEstimate | None, tip_xyz, J: np.ndarray, progress_m: float,
+               heading_px=None) -> MotionReading:
         """Add a frame: ``tip_xyz`` the kinematic tip (robot frame, m), ``J`` px per m of robot XY,
-        ``progress_m`` how far the motion has gone (grows)."""
+        ``progress_m`` how far the motion has gone (grows), ``heading_px`` the unit image direction
+        the needle points in (None: only the ``threshold_px`` test)."""
         if tip is None or tip.confidence < self.min_confidence:
             return MotionReading(None, False)
         p = np.asarray(tip_xyz, float)
@@ -79,7 +87,11 @@ class UnexplainedTipMotion:
             return MotionReading(None, False)
         rest = _unexplained(frames[-self.k:], frames[last + 1 - self.k: last + 1], J)
         motion = float(np.linalg.norm(rest))
-        self._run = self._run + 1 if self.threshold_px <= motion < self.max_jump_px else 0
+        over = motion >= self.threshold_px
+        if heading_px is not None:
+            h = np.asarray(heading_px, float)
+            over = over or abs(float(rest[1] * h[0] - rest[0] * h[1])) >= self.across_px
+        self._run = self._run + 1 if over and motion < self.max_jump_px else 0
         return MotionReading(motion, self._run >= self.consecutive)
 
 

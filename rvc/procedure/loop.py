@@ -69,7 +69,8 @@ class ProcedureLoop:
         self.robot, self.camera = robot, camera
         self.tip_detector, self.contact_detector, self.puncture_detector = tip, contact, puncture
         self.params = params or nav.ProcedureParams()
-        self.slide_detector = UnexplainedTipMotion(self.params.contact_slide_px, window_m=CONTACT_WINDOW_M)
+        self.slide_detector = UnexplainedTipMotion(self.params.contact_slide_px, window_m=CONTACT_WINDOW_M,
+                                                   across_px=self.params.contact_slide_across_px)
         self.retreat_detector = TipRetreat(self.params.puncture_retreat_px)
         self.decoy_watch = StaticDecoyWatch()
         self.graze_watch = GrazeWatch()
@@ -344,8 +345,9 @@ class ProcedureLoop:
         decoy = self._watch_decoys(tip, pose_frame.translation, frame.t)
         tip, decoy = self._dead_reckon(tip, decoy, pose_frame.translation, frame.t)
         graze = self._watch_graze(tip, pose_frame.translation)
-        self._slide = self.slide_detector.update(tip, pose_frame.translation, self.state.servo.J,
-                                                 self.state.lower_start_z - pose_frame.translation[2]) if (
+        self._slide = self.slide_detector.update(
+            tip, pose_frame.translation, self.state.servo.J, self.state.lower_start_z - pose_frame.translation[2],
+            nav.needle_heading_px(self.state.servo.J, pose_frame.rotation[:, 2])) if (
             self.state.contact_armed and phase is nav.Phase.LOWER) else None
         self._retreat = self.retreat_detector.update(tip, pose_frame.translation, pose_frame.rotation[:, 2],
                                                      self.state.servo.J) if inserting else None

@@ -85,6 +85,12 @@ class ProcedureParams:
     # 57.3 / 159.7, paper protocol 18 / 24 both, 43.9 / 79.8 against 51.5 / 136.8; retries after an insertion
     # cap in free space 11 against 5 of 72 trials, no contact declared before the true one in either
     contact_slide_px: float = 2.0
+    # ... or across the needle this much (tip_motion.py: the tip network scatters half as much across the needle as
+    # along it; over 1202 free-space lowering frames of a paper and an eight-eye campaign (session 34) the cue's
+    # reading had std 0.29 px across, 0.55 along, at most 1.07 across, while the tip pressed on a vessel skids
+    # sideways off its crown: replayed, 1.2 px fires on 34 of those lowerings' contacts, 3.7 um shallower (median),
+    # and in free space only where the 2 px test already did)
+    contact_slide_across_px: float = 1.2
     puncture_retreat_px: float = 4.0  # second puncture cue: the tip estimate falls this far back along the needle
     mpc: bool = True  # re-plan every cycle (and re-target the XY servo every frame)
     align_speed_m_s: float = 0.5e-3
@@ -244,6 +250,7 @@ class NavState:
     recent_px: tuple[tuple[float, float], ...] = ()  # tip estimates since the last XY move
     moving_px: tuple[tuple[float, float], ...] = ()  # the latest estimates while a servo move runs (MPC)
     waypoint: np.ndarray | None = None
+    waypoint_t: float | None = None  # when the MPC lowering queued its last eta step
     started_t: float | None = None
     phase_t: float = 0.0
     lower_start_z: float | None = None
@@ -317,10 +324,14 @@ def _tip_px(obs: Observation, params: ProcedureParams) -> np.ndarray | None:
     return np.array([obs.tip.u, obs.tip.v])
 
 
-def _needle_heading_px(state: NavState, obs: Observation) -> np.ndarray:
-    """Unit image direction in which the needle points (its axis through the Jacobian)."""
-    forward = state.servo.J @ obs.tip_axis[:2]
+def needle_heading_px(J: np.ndarray, axis) -> np.ndarray:
+    """Unit image direction in which the needle points: its axis (robot frame) through the image Jacobian."""
+    forward = np.asarray(J, float) @ np.asarray(axis, float)[:2]
     return forward / max(float(np.linalg.norm(forward)), 1e-12)
+
+
+def _needle_heading_px(state: NavState, obs: Observation) -> np.ndarray:
+    return needle_heading_px(state.servo.J, obs.tip_axis)
 
 
 def _move(state: NavState, waypoint: np.ndarray, speed: float, **flags) -> tuple[NavState, Command]:
@@ -602,14 +613,18 @@ def _lift_off(state: NavState, obs: Observation, z: float, params: ProcedurePara
 
 
 def _lower_on(state: NavState, obs: Observation, params: ProcedureParams):
-    """The next eta step down: from rest without MPC, queued before the last one ends with it."""
+    """The next eta step down: from rest without MPC, queued before the last one ends with it, one per
+    ``eta_m / lower_speed_m_s`` seconds.  (Queued by position alone, each rest-to-rest plan started from the
+    last one's speed and ran ahead: the MPC lowerings of a paper campaign went at 0.26 mm/s median against
+    0.2 asked, and their contacts were seen 8 um deeper on average, session 34.)"""
     if not params.mpc:
         return _move(state, obs.tip_xyz - np.array([0, 0, params.eta_m]), params.lower_speed_m_s)
-    if state.waypoint is not None and obs.tip_xyz[2] - state.waypoint[2] > params.eta_m / 2:
+    if state.waypoint is not None and (obs.tip_xyz[2] - state.waypoint[2] > params.eta_m / 2 or (
+            state.waypoint_t is not None and obs.t - state.waypoint_t < params.eta_m / params.lower_speed_m_s)):
         return state, Command()
     base = obs.tip_xyz if state.waypoint is None else state.waypoint
     wp = base - np.array([0, 0, params.eta_m])
-    return dataclasses.replace(state, waypoint=wp), Command("move", wp, params.lower_speed_m_s)
+    return dataclasses.replace(state, waypoint=wp, waypoint_t=obs.t), Command("move", wp, params.lower_speed_m_s)
 
 
 def _contact(state: NavState, obs: Observation, params: ProcedureParams):

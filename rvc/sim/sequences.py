@@ -22,6 +22,7 @@ import numpy as np
 from rvc.config import Scenario
 from rvc.procedure.navigation import ProcedureParams
 from rvc.sim.datasets import random_scenario
+from rvc.sim.microscope import project
 from rvc.sim.scripted import pick_target
 from rvc.sim.world import GroundTruth, SimWorld
 from rvc.types import Frame
@@ -40,6 +41,7 @@ class ContactSequence:
     contact_z_m: float  # kinematic tip height at the true first contact
     contact_index: int  # first frame exposed at or after the true contact
     world_seed: int
+    heading_px: np.ndarray  # (2,) unit image direction the needle points in (the tip-slide cue's across test)
 
 
 @dataclass
@@ -133,7 +135,11 @@ def contact_sequence(base: Scenario, seed: int, speed: float = LOWER_SPEED, past
     contact_z = _lower(rec, speed, past_contact_m, seed)
     z = np.array([g.kinematic_tip_m[2] for g in rec.truths])
     index = int(np.argmax(z <= contact_z)) if (z <= contact_z).any() else len(z) - 1
-    return ContactSequence(rec.frames, np.array([g.tip_px for g in rec.truths]), z, contact_z, index, world_seed)
+    pose = world.tip_pose
+    ends = project(world.camera_state, np.array([pose.translation, pose.translation + 1e-3 * pose.rotation[:, 2]]))
+    heading = (ends[1] - ends[0]) / np.linalg.norm(ends[1] - ends[0])
+    return ContactSequence(rec.frames, np.array([g.tip_px for g in rec.truths]), z, contact_z, index, world_seed,
+                           heading)
 
 
 def _off_vein(world: SimWorld, rng: np.random.Generator, target: np.ndarray) -> np.ndarray | None:
