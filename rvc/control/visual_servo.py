@@ -122,3 +122,9 @@ def servo_step(est: BroydenJacobian, goal_px, tip_px, params: ServoParams, max_s
     dp = np.linalg.solve(J, err)
     n = float(np.linalg.norm(dp))
     return dp if n <= max_step_m else dp * (max_step_m / n)
+
+
+def needle_heading_px(J: np.ndarray, axis) -> np.ndarray:
+    """Unit image direction in which the needle points: its axis (robot frame) through the image Jacobian."""
+    forward = np.asarray(J, float) @ np.asarray(axis, float)[:2]
+    return forward / max(float(np.linalg.norm(forward)), 1e-12)

@@ -42,6 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rvc.control.visual_servo import needle_heading_px
 from rvc.types import TipEstimate
 
 CONTACT_WINDOW_M = 40e-6  # the contact cue compares the tip with where it was this much lowering earlier
@@ -261,8 +262,7 @@ class TipRetreat:
         if len(self._frames) < self.k + self.gap:
             self._frames.append(frame)
             return RetreatReading(None, False)
-        forward = np.asarray(J, float) @ np.asarray(axis, float)[:2]
-        forward = forward / max(float(np.linalg.norm(forward)), 1e-12)
+        forward = needle_heading_px(J, axis)
         self._anchored.append(-float(_unexplained([frame], self._anchor, J) @ forward))
         retreat = -float(_unexplained([frame], reference, J) @ forward)
         self._readings.append(retreat)

@@ -29,6 +29,7 @@ import numpy as np
 
 from rvc.control.rcm_trajectory import RcmTrajectoryOptimizer, Trajectory, rcm_error_m, rcm_goal_rotation
 from rvc.control.tracker import TrajectoryTracker
+from rvc.control.visual_servo import needle_heading_px
 from rvc.interfaces import ContactDetector, Microscope, PunctureDetector, Robot, TipDetector
 from rvc.perception.decoy_watch import StaticDecoyWatch
 from rvc.perception.focus_watch import FocusWatch
@@ -347,7 +348,7 @@ class ProcedureLoop:
         graze = self._watch_graze(tip, pose_frame.translation)
         self._slide = self.slide_detector.update(
             tip, pose_frame.translation, self.state.servo.J, self.state.lower_start_z - pose_frame.translation[2],
-            nav.needle_heading_px(self.state.servo.J, pose_frame.rotation[:, 2])) if (
+            needle_heading_px(self.state.servo.J, pose_frame.rotation[:, 2])) if (
             self.state.contact_armed and phase is nav.Phase.LOWER) else None
         self._retreat = self.retreat_detector.update(tip, pose_frame.translation, pose_frame.rotation[:, 2],
                                                      self.state.servo.J) if inserting else None

@@ -18,8 +18,8 @@ from enum import Enum
 
 import numpy as np
 
-from rvc.control.visual_servo import (BroydenJacobian, ServoParams, observe, probe_jacobian, restart_reference,
-                                      servo_step)
+from rvc.control.visual_servo import (BroydenJacobian, ServoParams, needle_heading_px, observe, probe_jacobian,
+                                      restart_reference, servo_step)
 from rvc.types import TipEstimate
 
 
@@ -324,16 +324,6 @@ def _tip_px(obs: Observation, params: ProcedureParams) -> np.ndarray | None:
     return np.array([obs.tip.u, obs.tip.v])
 
 
-def needle_heading_px(J: np.ndarray, axis) -> np.ndarray:
-    """Unit image direction in which the needle points: its axis (robot frame) through the image Jacobian."""
-    forward = np.asarray(J, float) @ np.asarray(axis, float)[:2]
-    return forward / max(float(np.linalg.norm(forward)), 1e-12)
-
-
-def _needle_heading_px(state: NavState, obs: Observation) -> np.ndarray:
-    return needle_heading_px(state.servo.J, obs.tip_axis)
-
-
 def _move(state: NavState, waypoint: np.ndarray, speed: float, **flags) -> tuple[NavState, Command]:
     return (dataclasses.replace(state, waypoint=waypoint, recent_px=(), moving_px=()),
             Command("move", waypoint, speed, **flags))
@@ -588,7 +578,7 @@ def _lower(state: NavState, obs: Observation, params: ProcedureParams):
     if np.linalg.norm(off) > params.drift_px:
         z = float(obs.tip_xyz[2])
         state = dataclasses.replace(state, first_drift_z=z if state.first_drift_z is None else state.first_drift_z)
-        if float(off @ _needle_heading_px(state, obs)) < 0:  # backward: not the pressed tip's slide ...
+        if float(off @ needle_heading_px(state.servo.J, obs.tip_axis)) < 0:  # backward: not the pressed tip's slide ...
             if (obs.ncc_drop or 0.0) >= params.backward_drift_min_drop:  # ... but the tenting wall's pull
                 return _contact_found(state, obs, "the tip fell back along the needle as its look changed")
             # below the lowering's first drift (27 of 30 first forward drifts came with the tip on the tissue) a
