@@ -115,6 +115,25 @@ def test_aligned_lowers_in_eta_steps_and_realigns_on_drift():
     assert s.phase is Phase.CONTACT and s.message == "contact (NCC drop)" and c.motion == "stop"
 
 
+def test_each_lowering_step_takes_a_share_of_a_drift_within_drift_px_out_in_xy():
+    """The microscope's tilt against robot Z walks the tip in the image as the needle lowers: every eta step
+    also servos lowering_servo_gain of the settled drift out, at most lowering_servo_max_px a step."""
+    s, _ = lowering()
+    J = LEARNT.J
+    s, cmds = run(s, [obs(0.4 + 0.1 * k, px=(320.6, 240.0), xyz=(0, 0, 0.96e-3)) for k in range(3)])
+    assert s.phase is Phase.LOWER and cmds[-1].motion == "move"
+    np.testing.assert_allclose(J @ cmds[-1].waypoint[:2], [-P.lowering_servo_gain * 0.6, 0.0], atol=1e-9)
+    assert cmds[-1].waypoint[2] == pytest.approx(0.96e-3 - P.eta_m)
+    # a larger drift, still within drift_px: the step is capped
+    s, cmds = run(s, [obs(0.8 + 0.1 * k, px=(320.0, 241.8), xyz=(0, 0, 0.92e-3)) for k in range(3)])
+    assert s.phase is Phase.LOWER
+    np.testing.assert_allclose(J @ cmds[-1].waypoint[:2], [0.0, -P.lowering_servo_max_px], atol=1e-9)
+    with pytest.raises(ValueError, match="lowering_servo_gain must be at most 1"):
+        ProcedureParams(lowering_servo_gain=1.5)
+    with pytest.raises(ValueError, match="lowering_servo_max_px must be finite and > 0"):
+        ProcedureParams(lowering_servo_max_px=0.0)
+
+
 def test_a_second_drift_at_the_depth_of_the_first_is_contact():
     s, _ = lowering()
     s, _ = run(s, [obs(0.4 + 0.1 * k, px=(323.0, 240.0), xyz=(0, 0, 0.96e-3)) for k in range(3)])

@@ -54,6 +54,12 @@ class ProcedureParams:
     # median of 15 frames no better than of 5); of 139 re-alignments at 1 px, 64 dragged a tip that was
     # already pressing on the tissue, and the rest mostly chased the tracker's error
     drift_px: float = 2.0
+    # ... and within it every eta step also takes this share of the drift out in XY (at most lowering_servo_max_px
+    # a step): the microscope's tilt against robot Z walks the true tip ~7 px per mm of lowering (3 degrees at the
+    # default 136 px/mm, out/trials of session 35: 6.0 / -4.6 px/mm, the same at every site), which a 2 px
+    # tolerance left in the placement, 0.6 px over a median lowering of 120 um, always to the same side
+    lowering_servo_gain: float = 0.5
+    lowering_servo_max_px: float = 0.5
     # ... and, when the drift points forward along the needle, lift this far up Z before re-aligning: such a
     # drift is as often the pressed tip sliding forward (the tip's bend at those drifts: 21 um median, 55 um
     # p90, same campaigns) as a drift, and servoing XY on the tissue drags and cuts it.  A second forward
@@ -189,8 +195,9 @@ class ProcedureParams:
             raise ValueError(f"drift_px ({self.drift_px}) must be at least alpha_px ({self.alpha_px})")
         if not 0 < self.gamma < 1 or not 0 < self.beta <= 1:
             raise ValueError(f"need 0 < gamma < 1 and 0 < beta <= 1, got gamma={self.gamma}, beta={self.beta}")
-        if self.min_servo_gain > 1:
-            raise ValueError(f"min_servo_gain must be at most 1, got {self.min_servo_gain!r}")
+        for name in ("min_servo_gain", "lowering_servo_gain"):
+            if getattr(self, name) > 1:
+                raise ValueError(f"{name} must be at most 1, got {getattr(self, name)!r}")
         if int(self.settle_frames) != self.settle_frames or int(self.n_traj) != self.n_traj:
             raise ValueError("settle_frames and n_traj must be integers")
         for name in counts:
@@ -592,7 +599,8 @@ def _lower(state: NavState, obs: Observation, params: ProcedureParams):
             return _lift_off(state, obs, z, params)
         if (obs.ncc_drop or 0.0) >= params.redrift_min_drop:
             return _contact_found(state, obs, "the tip deflected again where it drifted before")
-    return _lower_on(state, obs, params)
+        return _lower_on(state, obs, params, np.zeros(2))  # the pressed tip's slide, perhaps: not servoed on
+    return _lower_on(state, obs, params, off)
 
 
 def _lift_off(state: NavState, obs: Observation, z: float, params: ProcedureParams):
@@ -602,18 +610,23 @@ def _lift_off(state: NavState, obs: Observation, z: float, params: ProcedurePara
     return _move(state, obs.tip_xyz + np.array([0, 0, params.drift_lift_m]), params.lower_speed_m_s)
 
 
-def _lower_on(state: NavState, obs: Observation, params: ProcedureParams):
-    """The next eta step down: from rest without MPC, queued before the last one ends with it, one per
-    ``eta_m / lower_speed_m_s`` seconds.  (Queued by position alone, each rest-to-rest plan started from the
-    last one's speed and ran ahead: the MPC lowerings of a paper campaign went at 0.26 mm/s median against
-    0.2 asked, and their contacts were seen 8 um deeper on average, session 34.)"""
-    if not params.mpc:
-        return _move(state, obs.tip_xyz - np.array([0, 0, params.eta_m]), params.lower_speed_m_s)
-    if state.waypoint is not None and (obs.tip_xyz[2] - state.waypoint[2] > params.eta_m / 2 or (
+def _lower_on(state: NavState, obs: Observation, params: ProcedureParams, off: np.ndarray):
+    """The next eta step down, with ``lowering_servo_gain`` of the drift ``off`` (px) taken out in XY: from rest
+    without MPC, queued before the last one ends with it, one per ``eta_m / lower_speed_m_s`` seconds.  (Queued
+    by position alone, each rest-to-rest plan started from the last one's speed and ran ahead: the MPC lowerings
+    of a paper campaign went at 0.26 mm/s median against 0.2 asked, and their contacts were seen 8 um deeper on
+    average, session 34.)"""
+    if params.mpc and state.waypoint is not None and (obs.tip_xyz[2] - state.waypoint[2] > params.eta_m / 2 or (
             state.waypoint_t is not None and obs.t - state.waypoint_t < params.eta_m / params.lower_speed_m_s)):
         return state, Command()
-    base = obs.tip_xyz if state.waypoint is None else state.waypoint
-    wp = base - np.array([0, 0, params.eta_m])
+    n = float(np.linalg.norm(off))
+    share = 0.0 if n == 0 else min(params.lowering_servo_gain, params.lowering_servo_max_px / n)
+    goal = current_goal(state, obs)
+    dxy = servo_step(state.servo, goal, goal + share * off, params.servo, params.max_align_step_m)
+    step = np.array([dxy[0], dxy[1], -params.eta_m])
+    if not params.mpc:
+        return _move(state, obs.tip_xyz + step, params.lower_speed_m_s)
+    wp = (obs.tip_xyz if state.waypoint is None else state.waypoint) + step
     return dataclasses.replace(state, waypoint=wp, waypoint_t=obs.t), Command("move", wp, params.lower_speed_m_s)
 
 
