@@ -106,6 +106,8 @@ def test_aligned_lowers_in_eta_steps_and_realigns_on_drift():
     assert s.phase is Phase.ALIGN and cmds[-1].motion == "move" and cmds[-1].waypoint[0] < 0  # back toward the goal
     s, cmds = run(s, [obs(1.5 + 0.1 * k, xyz=up) for k in range(3)])
     assert s.phase is Phase.LOWER and s.event == "realigned" and not cmds[-1].start_contact
+    # the surface is near: the lowering goes on at relower_speed_m_s
+    assert P.relower_speed_m_s < P.lower_speed_m_s and cmds[-1].speed_m_s == P.relower_speed_m_s
     # drifting again well below the first drift: a drift; re-align, and the NCC may fire while re-aligning
     low = (0, 0, 0.92e-3 - P.redrift_depth_m - 1e-5)
     s, _ = run(s, [obs(1.8 + 0.1 * k, px=(323.0, 240.0), xyz=low) for k in range(3)])
@@ -132,6 +134,25 @@ def test_each_lowering_step_takes_a_share_of_a_drift_within_drift_px_out_in_xy()
         ProcedureParams(lowering_servo_gain=1.5)
     with pytest.raises(ValueError, match="lowering_servo_max_px must be finite and > 0"):
         ProcedureParams(lowering_servo_max_px=0.0)
+
+
+def test_a_tracker_jump_while_lowering_is_not_a_drift_unless_it_lasts():
+    """An estimate lowering_jump_px from the goal is left out of the drift's median for up to max_jump_frames
+    frames in a row (a tracker flickering onto a look-alike); held longer, it is the tip: a drift."""
+    s, _ = lowering()
+    far = (320.0 + P.lowering_jump_px + 4.0, 240.0)
+    t = 0.4
+    for _ in range(3):  # flicker: every other frame on the look-alike
+        s, c = nav.step(s, obs(t, px=far, xyz=(0, 0, 0.96e-3)), P)
+        assert s.phase is Phase.LOWER and c.motion == "none" and s.jump_frames == 1
+        s, c = nav.step(s, obs(t + 0.05, xyz=(0, 0, 0.96e-3)), P)
+        assert s.phase is Phase.LOWER and s.jump_frames == 0
+        t += 0.1
+    assert c.motion == "move" and c.waypoint[2] == pytest.approx(0.96e-3 - P.eta_m)  # the good frames lowered on
+    s, cmds = run(s, [obs(t + 0.05 * k, px=far, xyz=(0, 0, 0.92e-3)) for k in range(P.max_jump_frames)])
+    assert s.phase is Phase.LOWER and all(c.motion == "none" for c in cmds)
+    s, cmds = run(s, [obs(t + 0.5 + 0.05 * k, px=far, xyz=(0, 0, 0.92e-3)) for k in range(P.settle_frames)])
+    assert s.phase is Phase.ALIGN and s.event == "drift"
 
 
 def test_a_second_drift_at_the_depth_of_the_first_is_contact():

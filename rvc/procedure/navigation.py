@@ -60,6 +60,14 @@ class ProcedureParams:
     # tolerance left in the placement, 0.6 px over a median lowering of 120 um, always to the same side
     lowering_servo_gain: float = 0.5
     lowering_servo_max_px: float = 0.5
+    # an estimate this far from the goal while lowering is a jump of the tracker, not the tip, for up to
+    # max_jump_frames frames in a row (then it is taken as the tip: a drift).  In the lowerings of four campaigns
+    # (session 35: paper, eight eyes, tilted, small veins) 235 of the 294 frames this far off had the true tip
+    # free and within 4 px of the goal, 184 of those runs one frame long, 13 frames at most; one site's tracker
+    # flickered every other frame onto a look-alike 13-15 px ahead, the 5-frame median followed it, and the drift
+    # rules took a contact in free space there (an insertion cap, and a placement 90 um off after the retry)
+    lowering_jump_px: float = 6.0
+    max_jump_frames: int = 6
     # ... and, when the drift points forward along the needle, lift this far up Z before re-aligning: such a
     # drift is as often the pressed tip sliding forward (the tip's bend at those drifts: 21 um median, 55 um
     # p90, same campaigns) as a drift, and servoing XY on the tissue drags and cuts it.  A second forward
@@ -101,6 +109,11 @@ class ProcedureParams:
     mpc: bool = True  # re-plan every cycle (and re-target the XY servo every frame)
     align_speed_m_s: float = 0.5e-3
     lower_speed_m_s: float = 0.2e-3
+    # ... and at most this once the lowering has drifted (the surface is near: 37 of 50 first drifts in four
+    # campaigns came with the tip on the tissue, session 35).  A contact seen by a second drift there came 46 um
+    # past the true one (mean of 27) at 0.2 mm/s: the tip deflects 2 px some 28 um past it, and the 5-frame
+    # median lags ~2.5 frames more (17 um at 0.2 mm/s); without MPC, at 0.1 mm/s
+    relower_speed_m_s: float = 0.1e-3
     # slow: once the tip is in the lumen, 4-12 um more of push against the far wall puncture it; in the five
     # session-10 campaigns at 50 um/s, 12 of the 18 double punctures came 2-4 frames after the puncture,
     # about when the tip-retreat cue fires.  At 25 um/s (the puncture network stepped at 3.5 Hz to match,
@@ -185,7 +198,7 @@ class ProcedureParams:
     rcm_distance_m: float = 0.02  # virtual RCM this far up the tool axis (paper's experiments)
 
     def __post_init__(self):
-        counts = ("insertion_retries", "max_graze_lifts")
+        counts = ("insertion_retries", "max_graze_lifts", "max_jump_frames")
         positive = [f.name for f in dataclasses.fields(self) if f.name != "mpc" and f.name not in counts]
         for name in positive:
             value = getattr(self, name)
@@ -273,6 +286,7 @@ class NavState:
     insert_from: tuple | None = None  # (tip px, kinematic tip xyz) at the insertion's first confident frame
     retries: int = 0  # insertions retried after a cap with the tip free
     graze_lifts: int = 0  # lifts of the first alignment's tip off the tissue it was dragged on
+    jump_frames: int = 0  # lowering frames in a row whose estimate jumped lowering_jump_px from the goal
     start_xy: tuple[float, float] | None = None  # kinematic tip XY at Start (the servo's travel is bounded from it)
     rearm: bool = False  # the next lowering takes a new NCC template (after a retry)
     message: str = ""
@@ -310,6 +324,7 @@ def _readiness(state: NavState) -> NavState:
 
 
 def _enter(state: NavState, phase: Phase, t: float, event: str | None = None, **changes) -> NavState:
+    changes = {"jump_frames": 0, **changes}
     if phase is Phase.ALIGN:  # every alignment starts with the whole step
         changes = {"servo_gain": 1.0, "settled_err": None, **changes}
     return dataclasses.replace(state, phase=phase, phase_t=t, event=event or phase.value, **changes)
@@ -466,7 +481,7 @@ def _align(state: NavState, obs: Observation, params: ProcedureParams):
         z0 = state.lower_start_z if state.lower_start_z is not None else float(obs.tip_xyz[2])
         state = _enter(state, Phase.LOWER, obs.t, "aligned" if start_contact else "realigned",
                        contact_armed=True, lower_start_z=z0, servo=restart_reference(state.servo), rearm=False)
-        return _move(state, obs.tip_xyz - np.array([0, 0, params.eta_m]), params.lower_speed_m_s,
+        return _move(state, obs.tip_xyz - np.array([0, 0, params.eta_m]), _lowering_speed(state, params),
                      start_contact=start_contact, restart_slide=True)
     return _servo_move(_damped(state, goal - median, params), obs, median, params)
 
@@ -572,7 +587,10 @@ def _lower(state: NavState, obs: Observation, params: ProcedureParams):
     px, stop = _servoing_tip(state, obs, params)
     if stop:
         return stop
-    state = dataclasses.replace(state, tip_seen_t=obs.t, message="")
+    jumped = np.linalg.norm(px - current_goal(state, obs)) > params.lowering_jump_px
+    if jumped and state.jump_frames < params.max_jump_frames:
+        return dataclasses.replace(state, tip_seen_t=obs.t, jump_frames=state.jump_frames + 1), Command()
+    state = dataclasses.replace(state, tip_seen_t=obs.t, message="", jump_frames=state.jump_frames if jumped else 0)
     if params.mpc:
         recent = (state.recent_px + ((float(px[0]), float(px[1])),))[-params.settle_frames:]
         state = dataclasses.replace(state, recent_px=recent)
@@ -610,14 +628,22 @@ def _lift_off(state: NavState, obs: Observation, z: float, params: ProcedurePara
     return _move(state, obs.tip_xyz + np.array([0, 0, params.drift_lift_m]), params.lower_speed_m_s)
 
 
+def _lowering_speed(state: NavState, params: ProcedureParams) -> float:
+    """``lower_speed_m_s``, or ``relower_speed_m_s`` if slower once this lowering has drifted."""
+    return params.lower_speed_m_s if state.first_drift_z is None else min(params.lower_speed_m_s,
+                                                                         params.relower_speed_m_s)
+
+
 def _lower_on(state: NavState, obs: Observation, params: ProcedureParams, off: np.ndarray):
-    """The next eta step down, with ``lowering_servo_gain`` of the drift ``off`` (px) taken out in XY: from rest
-    without MPC, queued before the last one ends with it, one per ``eta_m / lower_speed_m_s`` seconds.  (Queued
+    """The next eta step down, with ``lowering_servo_gain`` of the drift ``off`` (px) taken out in XY, at
+    ``lower_speed_m_s`` (``relower_speed_m_s`` once it has drifted): from rest without MPC, queued before the
+    last one ends with it, one per eta at that speed.  (Queued
     by position alone, each rest-to-rest plan started from the last one's speed and ran ahead: the MPC lowerings
     of a paper campaign went at 0.26 mm/s median against 0.2 asked, and their contacts were seen 8 um deeper on
     average, session 34.)"""
+    speed = _lowering_speed(state, params)
     if params.mpc and state.waypoint is not None and (obs.tip_xyz[2] - state.waypoint[2] > params.eta_m / 2 or (
-            state.waypoint_t is not None and obs.t - state.waypoint_t < params.eta_m / params.lower_speed_m_s)):
+            state.waypoint_t is not None and obs.t - state.waypoint_t < params.eta_m / speed)):
         return state, Command()
     n = float(np.linalg.norm(off))
     share = 0.0 if n == 0 else min(params.lowering_servo_gain, params.lowering_servo_max_px / n)
@@ -625,9 +651,9 @@ def _lower_on(state: NavState, obs: Observation, params: ProcedureParams, off: n
     dxy = servo_step(state.servo, goal, goal + share * off, params.servo, params.max_align_step_m)
     step = np.array([dxy[0], dxy[1], -params.eta_m])
     if not params.mpc:
-        return _move(state, obs.tip_xyz + step, params.lower_speed_m_s)
+        return _move(state, obs.tip_xyz + step, speed)
     wp = (obs.tip_xyz if state.waypoint is None else state.waypoint) + step
-    return dataclasses.replace(state, waypoint=wp, waypoint_t=obs.t), Command("move", wp, params.lower_speed_m_s)
+    return dataclasses.replace(state, waypoint=wp, waypoint_t=obs.t), Command("move", wp, speed)
 
 
 def _contact(state: NavState, obs: Observation, params: ProcedureParams):
