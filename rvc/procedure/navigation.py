@@ -559,9 +559,10 @@ def _servo_move(state: NavState, obs: Observation, tip_px: np.ndarray, params: P
 
 
 def _lower(state: NavState, obs: Observation, params: ProcedureParams):
-    """eta steps along robot Z (paper eq. needle_lowering); lift off and back to ALIGN when the drift
-    exceeds ``drift_px``; contact when it does so again at the same depth with the NCC drop begun
-    (``redrift_min_drop``).
+    """eta steps along robot Z (paper eq. needle_lowering), each also servoing a share of a drift within
+    ``drift_px`` out in XY; lift off and back to ALIGN when the drift exceeds ``drift_px``; contact when it
+    does so again at the same depth with the NCC drop begun (``redrift_min_drop``).  An estimate
+    ``lowering_jump_px`` from the goal is a jump of the tracker, left out, for ``max_jump_frames`` in a row.
 
     Without MPC each step starts from rest after the drift was judged on
     ``settle_frames`` frames; with MPC the next step is queued before the last
@@ -636,11 +637,10 @@ def _lowering_speed(state: NavState, params: ProcedureParams) -> float:
 
 def _lower_on(state: NavState, obs: Observation, params: ProcedureParams, off: np.ndarray):
     """The next eta step down, with ``lowering_servo_gain`` of the drift ``off`` (px) taken out in XY, at
-    ``lower_speed_m_s`` (``relower_speed_m_s`` once it has drifted): from rest without MPC, queued before the
-    last one ends with it, one per eta at that speed.  (Queued
-    by position alone, each rest-to-rest plan started from the last one's speed and ran ahead: the MPC lowerings
-    of a paper campaign went at 0.26 mm/s median against 0.2 asked, and their contacts were seen 8 um deeper on
-    average, session 34.)"""
+    :func:`_lowering_speed`: from rest without MPC, queued before the last one ends with it, one per eta at that
+    speed.  (Queued by position alone, each rest-to-rest plan started from the last one's speed and ran ahead:
+    the MPC lowerings of a paper campaign went at 0.26 mm/s median against 0.2 asked, and their contacts were
+    seen 8 um deeper on average, session 34.)"""
     speed = _lowering_speed(state, params)
     if params.mpc and state.waypoint is not None and (obs.tip_xyz[2] - state.waypoint[2] > params.eta_m / 2 or (
             state.waypoint_t is not None and obs.t - state.waypoint_t < params.eta_m / speed)):
