@@ -43,9 +43,6 @@ JOG_DIRECTIONS = {"X-": ((-1, 0, 0), False), "X+": ((1, 0, 0), False), "Y-": ((0
                   "Y+": ((0, 1, 0), False), "Up": ((0, 0, 1), False), "Down": ((0, 0, -1), False),
                   "Needle in": ((0, 0, 1), True), "Needle out": ((0, 0, -1), True)}
 RECORD_AFTER_STOP_S = 5.0  # a stopped procedure's recording goes on this long, then ends (the stop stays)
-# outside a procedure the tip network runs at 10 Hz (the overlay only): at every frame an idle console with
-# the shipped networks used 1.57 CPU cores of this 2-core machine, at 10 Hz 1.00 (session 19)
-IDLE_DETECT_PERIOD_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -150,8 +147,7 @@ class Controller(SnapshotThread):
         world = SimWorld(scenario)
         bench_start(world)
         tip, contact, puncture = self._detectors(world)
-        return world, ProcedureLoop(world.robot, world.camera, tip, contact, puncture, self._params, kin=world.kin,
-                                    idle_detect_period_s=IDLE_DETECT_PERIOD_S)
+        return world, ProcedureLoop(world.robot, world.camera, tip, contact, puncture, self._params, kin=world.kin)
 
     # ----------------------------------------------------------- thread API
     def close(self) -> None:

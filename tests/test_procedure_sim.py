@@ -129,17 +129,21 @@ def test_the_tip_detector_is_told_the_needle_is_in_the_tissue_from_the_contact_t
     assert any(told) and not all(told)
 
 
-def test_outside_a_procedure_the_tip_is_detected_at_the_idle_rate_and_on_every_frame_of_one():
+def test_the_tip_is_detected_at_the_overlay_rate_before_start_and_in_the_withdrawal_and_on_every_frame_between(
+        monkeypatch):
+    from rvc.perception.retina_motion import RetinaMotion
     from rvc.procedure.loop import ProcedureLoop
     from rvc.procedure.navigation import Phase
     from rvc.sim.world import SimWorld
 
     world = SimWorld(load_scenario())
     tip, contact, puncture = oracle_detectors(world)
-    seen = []
+    seen, retina = [], []
     detect = tip.detect
     tip.detect = lambda frame, exclude=(), in_tissue=False: (seen.append(frame.t), detect(frame, exclude, in_tissue))[1]
-    loop = ProcedureLoop(world.robot, world.camera, tip, contact, puncture, kin=world.kin, idle_detect_period_s=0.1)
+    transform = RetinaMotion.transform
+    monkeypatch.setattr(RetinaMotion, "transform", lambda self, image: (retina.append(1), transform(self, image))[1])
+    loop = ProcedureLoop(world.robot, world.camera, tip, contact, puncture, kin=world.kin, overlay_detect_period_s=0.1)
     frames = []
     loop.run(world.step, world.clock.now, lambda lp: (frames.append(lp.records[-1]["t"]), False)[1], 1.0)
     assert loop.state.phase is Phase.IDLE and len(frames) >= 28
@@ -151,8 +155,18 @@ def test_outside_a_procedure_the_tip_is_detected_at_the_idle_rate_and_on_every_f
     n0, frames[:] = len(seen), []
     loop.run(world.step, world.clock.now, lambda lp: (frames.append(lp.records[-1]["t"]), False)[1], 0.5)
     assert loop.state.phase is Phase.ALIGN and len(seen) - n0 == len(frames)  # the Start frame on: every frame
-    with pytest.raises(ValueError, match="idle_detect_period_s"):
-        ProcedureLoop(world.robot, world.camera, tip, contact, puncture, kin=world.kin, idle_detect_period_s=-1.0)
+    assert len(retina) == len(frames) - 1  # the goal re-registered on every frame after the Start frame
+    loop.request("stop")
+    loop.run(world.step, world.clock.now, lambda lp: lp.state.phase is Phase.ABORTED, 0.5)
+    loop.request("retract")  # the withdrawal waits on the robot: the tip only feeds the overlay
+    n0, r0 = len(seen), len(retina)
+    withdrawal = []
+    loop.run(world.step, world.clock.now, lambda lp: (withdrawal.append(lp.records[-1]["phase"]), lp.state.phase is Phase.IDLE)[1], 6.0)
+    assert loop.state.phase is Phase.IDLE and withdrawal.count("retract") >= 60  # 0.5 mm at 0.15 mm/s
+    assert len(seen) - n0 <= withdrawal.count("retract") / 3 + 2 and np.all(np.diff(seen[n0 + 1:]) >= 0.1 - 1e-9)
+    assert len(retina) == r0 + 1  # only on the request's own frame, still stopped
+    with pytest.raises(ValueError, match="overlay_detect_period_s"):
+        ProcedureLoop(world.robot, world.camera, tip, contact, puncture, kin=world.kin, overlay_detect_period_s=-1.0)
 
 
 @pytest.mark.slow

@@ -51,6 +51,12 @@ MIN_RETINA_INLIERS = 12  # feature matches agreeing with the retina's motion bel
 # the eye: breathing moves it by 0.6 px a frame at most (60 um at 0.25 Hz, 175 px/mm)
 CAMERA_JUMP_PX = 4.0
 IN_TISSUE = (nav.Phase.CONTACT, nav.Phase.INSERT, nav.Phase.PUNCTURE, nav.Phase.HOLD)  # the tip detector's in_tissue
+# where the tip estimate feeds only the overlay (the navigation waits on the robot, not the image): before Start
+# and through the withdrawal, a quarter of a campaign's simulated time
+OVERLAY_ONLY = (nav.Phase.IDLE, nav.Phase.READY, nav.Phase.RETRACT)
+# the tip network there at 10 Hz: at every frame an idle console with the shipped networks used 1.57 CPU cores of
+# this 2-core machine, at 10 Hz 1.00 (session 19)
+OVERLAY_DETECT_PERIOD_S = 0.1
 JOG_MAX_M = 1e-3  # one manual jog step at most
 JOG_SPEED_MAX_M_S = 0.5e-3  # the alignment's speed
 
@@ -60,13 +66,14 @@ class ProcedureLoop:
                  puncture: PunctureDetector, params: nav.ProcedureParams | None = None,
                  kin: SherKinematics | None = None, optimizer: RcmTrajectoryOptimizer | None = None,
                  image_size: tuple[int, int] = (640, 480), limits: SafetyLimits | None = None,
-                 idle_detect_period_s: float = 0.0):
-        """``idle_detect_period_s``: outside a procedure (idle, ready) the tip is detected at most this
-        often and the last estimate shown in between (the console: the tip network is most of a frame's
-        computing, and before Start it only feeds the overlay); 0 detects on every frame.  A frame
-        that carries an operator request, and every frame of a procedure, is always detected."""
-        if not (np.isfinite(idle_detect_period_s) and idle_detect_period_s >= 0):
-            raise ValueError(f"idle_detect_period_s must be finite and >= 0, got {idle_detect_period_s!r}")
+                 overlay_detect_period_s: float = OVERLAY_DETECT_PERIOD_S):
+        """``overlay_detect_period_s``: where the tip estimate only feeds the overlay (:data:`OVERLAY_ONLY`:
+        idle, ready, the withdrawal) the tip is detected at most this often and the last estimate shown in
+        between, and the retina's motion is not tracked (the tip network is most of a frame's computing);
+        0 detects on every frame.  A frame that carries an operator request, and every frame from Start
+        to the hold, is always detected."""
+        if not (np.isfinite(overlay_detect_period_s) and overlay_detect_period_s >= 0):
+            raise ValueError(f"overlay_detect_period_s must be finite and >= 0, got {overlay_detect_period_s!r}")
         self.robot, self.camera = robot, camera
         self.tip_detector, self.contact_detector, self.puncture_detector = tip, contact, puncture
         self.params = params or nav.ProcedureParams()
@@ -98,8 +105,8 @@ class ProcedureLoop:
         self.last_frame = None  # the newest processed camera frame (recordings)
         self._qd_sent = np.zeros(5)
         self._last_tip = None
-        self.idle_detect_period_s = float(idle_detect_period_s)
-        self._idle_tip: TipEstimate | None = None  # the last detection outside a procedure
+        self.overlay_detect_period_s = float(overlay_detect_period_s)
+        self._overlay_tip: TipEstimate | None = None  # the last detection in an overlay-only phase
         self._ncc = None
         self._slide = None
         self._retreat = None
@@ -311,13 +318,13 @@ class ProcedureLoop:
 
     def _process(self, frame, js, request: str | None) -> dict:
         p = self.params
-        idle = self.state.phase in (nav.Phase.IDLE, nav.Phase.READY) and request is None
-        if idle and self._idle_tip is not None and frame.t - self._idle_tip.t < self.idle_detect_period_s:
-            tip = self._idle_tip
+        overlay = self.state.phase in OVERLAY_ONLY and request is None
+        if overlay and self._overlay_tip is not None and frame.t - self._overlay_tip.t < self.overlay_detect_period_s:
+            tip = self._overlay_tip
         else:
             tip = self.tip_detector.detect(frame, self.decoy_watch.excluded(self._retina_M),
                                            in_tissue=self.state.phase in IN_TISSUE)
-            self._idle_tip = tip if idle else None
+            self._overlay_tip = tip if overlay else None
         around = (self._last_tip.u, self._last_tip.v) if self._last_tip is not None else (tip.u, tip.v)
         self._cover = tip_cover(frame.image, around)
         if self._cover:  # the tip is unseen under glare or blood whatever the network says, the puncture cues blind
@@ -458,7 +465,7 @@ class ProcedureLoop:
             self.tip_odometry.reset()
         elif phase in (nav.Phase.IDLE, nav.Phase.READY):
             self._retina, self._goal_shift, self._retina_M = None, (0.0, 0.0), None
-        elif self._retina is not None and self.state.goal_px is not None:
+        elif self._retina is not None and phase is not nav.Phase.RETRACT and self.state.goal_px is not None:
             motion = self._retina.transform(frame.image)
             if motion.inliers >= MIN_RETINA_INLIERS:
                 u, v = motion.apply(self.state.goal_px)
