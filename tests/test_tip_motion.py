@@ -221,7 +221,12 @@ def test_the_tracker_losing_a_well_tracked_tip_is_the_puncture():
     assert not any(r.fired for r in _insert_confidence(TipRetreat(), [0.85] * 40 + [0.3] + [0.85] * 9))  # a dip
     # a tip tracked doubtfully all along (below the floor): the same fall is no evidence
     assert not any(r.fired for r in _insert_confidence(TipRetreat(), [0.6] * 40 + [0.2] * 10))
-    assert not any(r.fired for r in _insert_confidence(TipRetreat(), [0.85] * 40 + [0.5] * 10))  # not half
+    assert not any(r.fired for r in _insert_confidence(TipRetreat(), [0.85] * 40 + [0.5] * 10))  # not 0.55 of it
+    # the tip sinking into the blood of a tilted campaign's vein (session 36): 0.52, then 0.45 and 0.21 of a
+    # 0.85 track; at a ratio of 0.5 the cue waited for two frames under 0.43 and the far wall gave first
+    sinking = _insert_confidence(TipRetreat(), [0.85] * 40 + [0.52, 0.45, 0.21, 0.62, 0.64])
+    assert next(i for i, r in enumerate(sinking) if r.fired) == 42
+    assert not any(r.fired for r in _insert_confidence(TipRetreat(faded_ratio=0.5), [0.85] * 40 + [0.52, 0.45, 0.21, 0.62]))
     with pytest.raises(ValueError, match="tip-retreat"):
         TipRetreat(faded_ratio=1.5)
 

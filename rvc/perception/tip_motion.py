@@ -197,12 +197,17 @@ class TipRetreat:
     the 154 insertions of four campaigns (`rvc trials --eyes 4|8 --per-eye 6`, two codes) it fires
     before the true puncture in none, earlier than the other rules in 23 of the 131 punctures (0.1 s,
     median), and in 4 of the 5 whose far wall gave, before it did (the other rules: after the
-    near wall's puncture, but too late to stop short of the far one)."""
+    near wall's puncture, but too late to stop short of the far one).  Its ratio 0.55 (session 36,
+    0.5 before): replayed on the 153 insertions of five campaigns (paper protocol twice, eight
+    eyes, tilted, small veins; throwaway script) it fires before the true puncture in none (the
+    lowest two-frame ratio before one: 0.636), earlier than the other rules in 13 of the
+    punctures (2 frames, median), and before the far wall gave in 1 of the 3 double punctures
+    (0.5: none; 0.6 and 0.7 fire earlier still, 0 and 2 of them before the puncture)."""
 
     def __init__(self, threshold_px: float = 4.0, k: int = 5, consecutive: int = 3, window: int = 4, gap: int = 1,
                  sustained_px: float = 2.5, sustained_count: int = 5, sustained_window: int = 8,
                  anchored_px: float = 10.0, min_confidence: float = 0.1, ahead_px: float = 4.0,
-                 faded_ratio: float = 0.5, faded_count: int = 2, faded_window: int = 30, faded_floor: float = 0.7,
+                 faded_ratio: float = 0.55, faded_count: int = 2, faded_window: int = 30, faded_floor: float = 0.7,
                  faded_min: int = 5):
         if (not 0 < sustained_px <= threshold_px <= anchored_px or k < 1 or not 1 <= consecutive <= window or gap < 0
                 or not 1 <= sustained_count <= sustained_window or not 0 <= min_confidence < 1 or ahead_px <= 0
