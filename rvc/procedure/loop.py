@@ -465,7 +465,7 @@ class ProcedureLoop:
             self.tip_odometry.reset()
         elif phase in (nav.Phase.IDLE, nav.Phase.READY):
             self._retina, self._goal_shift, self._retina_M = None, (0.0, 0.0), None
-        elif self._retina is not None and phase is not nav.Phase.RETRACT and self.state.goal_px is not None:
+        elif self._retina is not None and phase not in OVERLAY_ONLY and self.state.goal_px is not None:
             motion = self._retina.transform(frame.image)
             if motion.inliers >= MIN_RETINA_INLIERS:
                 u, v = motion.apply(self.state.goal_px)
