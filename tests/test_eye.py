@@ -125,3 +125,22 @@ def test_clear_above_never_claims_a_point_at_or_below_the_surface():
         assert not clear[np.full(len(xy), dz <= 0)].any()
         if dz >= 200e-6:
             assert clear.all()  # a needle 0.2 mm up skips the search everywhere in the field
+
+
+def test_nearest_vessel_is_the_same_found_through_a_cell_gathered_once_or_per_query():
+    """The mechanics' query (no kind, no vessel) reuses each grid cell's gathered segments; the answer is that
+    of the filtered query restricted to the vessel it finds, to the bit."""
+    eye = Eye(EyeConfig(), 3)
+    rng = np.random.default_rng(1)
+    found = 0
+    for xy in eye.center_xy + rng.uniform(-2e-3, 2e-3, (300, 2)):
+        first, again = eye.nearest_vessel(xy), eye.nearest_vessel(xy)
+        if first is None:
+            assert again is None
+            continue
+        found += 1
+        own = eye.nearest_vessel(xy, vessel=first.index)
+        for hit in (again, own):
+            assert (hit.index, hit.distance, hit.radius) == (first.index, first.distance, first.radius)
+            assert np.array_equal(hit.point, first.point) and np.array_equal(hit.tangent, first.tangent)
+    assert found > 100

@@ -4,7 +4,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from rvc.control.rcm_trajectory import RcmTrajectoryOptimizer, rcm_error_m, rcm_goal_rotation
+from rvc.control.rcm_trajectory import RcmTrajectoryOptimizer, rcm_distance_m, rcm_error_m, rcm_goal_rotation
 
 Q0 = np.array([0.001, -0.002, 0.0, 0.05, -0.1])
 RCM_M = 0.02
@@ -26,6 +26,10 @@ def test_rcm_error_is_distance_of_rcm_from_tool_axis():
     p = np.array([0.01, 0.02, 0.0])
     assert rcm_error_m(p, R, p - 0.02 * R[:, 2]) < 1e-15
     assert rcm_error_m(p, R, p - 0.02 * R[:, 2] + 3e-6 * R[:, 0]) == pytest.approx(3e-6, rel=1e-9)
+    rcm = p - 0.02 * R[:, 2] + np.array([2e-6, -1e-6, 4e-6])
+    assert rcm_distance_m(p, R[:, 2], rcm) == rcm_error_m(p, R, rcm)  # the unchecked path, to the bit
+    with pytest.raises(ValueError, match="rotation"):
+        rcm_error_m(p, 2 * R, rcm)
 
 
 def test_goal_rotation_is_reachable_and_points_through_rcm(kin):

@@ -56,8 +56,13 @@ def _rotation(value, name: str) -> np.ndarray:
 
 def rcm_error_m(p, R, p_rcm) -> float:
     """Sclera constraint residual ||(I - r_z r_z^T)(p_rcm - p)|| with r_z = R e_z (paper eq. problem_sclera)."""
-    d = _vector(p_rcm, "p_rcm") - _vector(p, "p")
-    r_z = _rotation(R, "R")[:, 2]
+    return rcm_distance_m(_vector(p, "p"), _rotation(R, "R")[:, 2], _vector(p_rcm, "p_rcm"))
+
+
+def rcm_distance_m(p: np.ndarray, r_z: np.ndarray, p_rcm: np.ndarray) -> float:
+    """:func:`rcm_error_m` of float arrays already known good (a kinematic pose's position and tool axis z):
+    the control ticks' path, without the checks (a tenth of the time)."""
+    d = p_rcm - p
     return float(np.linalg.norm(d - r_z * (r_z @ d)))
 
 

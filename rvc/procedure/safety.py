@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rvc.control.rcm_trajectory import Trajectory, rcm_error_m
+from rvc.control.rcm_trajectory import Trajectory, rcm_distance_m
 from rvc.robot.kinematics import SherKinematics
 
 
@@ -94,7 +94,7 @@ class SafetyMonitor:
         p, axis = pose.translation, pose.rotation[:, 2]
         if (why := self._camera_fault(t, last_frame_t, inserting=contact_xyz is not None)) is not None:
             return self._veto(why)
-        if rcm_m is not None and (err := rcm_error_m(p, pose.rotation, rcm_m)) > lim.rcm_error_m:
+        if rcm_m is not None and (err := rcm_distance_m(p, axis, rcm_m)) > lim.rcm_error_m:
             return self._veto(f"RCM error {err * 1e6:.0f} um over its {lim.rcm_error_m * 1e6:.0f} um limit")
         if plan is not None and (dev := float(np.min(np.linalg.norm(plan.p - p, axis=1)))) > lim.tracking_error_m:
             return self._veto(f"tracking error: tip {dev * 1e6:.0f} um from the planned path "
@@ -111,7 +111,7 @@ class SafetyMonitor:
             j = int(leaving[0])
             return self._veto(f"joint {self.kin.joint_names[j]} would leave its travel ({q[j]:.4g} moving {qd[j]:+.3g}/s)")
         out = self._clip(t, q, qd)
-        return self._pass(t, out, not np.allclose(out, qd, rtol=1e-9, atol=0.0))
+        return self._pass(t, out, bool(np.any(np.abs(out - qd) > 1e-9 * np.abs(qd))))
 
     def watch(self, t: float, q: np.ndarray, last_frame_t: float | None) -> str | None:
         """The checks that still matter while the robot holds still during a procedure (the hold for

@@ -104,17 +104,26 @@ class Eye:
         number ``vessel``), searched within ``GRID_M`` of the point; ``None`` when none is that close."""
         p = np.asarray(xy, float)[:2]
         cell = tuple(np.floor((p - self.center_xy) / GRID_M).astype(int))
-        cand = self._grid.get(cell)
-        if cand is None:
-            return None
-        if kind is not None:
-            cand = cand[self._seg_kind[cand] == kind]
-        if vessel is not None:
-            cand = cand[self._seg_vessel[cand] == vessel]
-        if len(cand) == 0:
-            return None
-        a, d = self._seg_a[cand], self._seg_b[cand] - self._seg_a[cand]
-        t = np.clip(np.einsum("ij,ij->i", p - a, d) / self._seg_len2[cand], 0.0, 1.0)
+        if kind is None and vessel is None:  # the mechanics' query, every tick on the tissue: the cell's
+            geometry = self._cell_geometry.get(cell)  # segments gathered once
+            if geometry is None:
+                cand = self._grid.get(cell)
+                if cand is None:
+                    return None
+                geometry = self._cell_geometry[cell] = self._segments(cand)
+            cand, a, d, len2 = geometry
+        else:
+            cand = self._grid.get(cell)
+            if cand is None:
+                return None
+            if kind is not None:
+                cand = cand[self._seg_kind[cand] == kind]
+            if vessel is not None:
+                cand = cand[self._seg_vessel[cand] == vessel]
+            if len(cand) == 0:
+                return None
+            cand, a, d, len2 = self._segments(cand)
+        t = np.clip(np.einsum("ij,ij->i", p - a, d) / len2, 0.0, 1.0)
         proj = a + t[:, None] * d
         dist = np.hypot(*(p - proj).T)
         j = int(np.argmin(dist))
@@ -289,3 +298,9 @@ class Eye:
                 for dy in (-1, 0, 1):
                     buckets.setdefault((cx + dx, cy + dy), []).append(i)
         self._grid = {k: np.array(v) for k, v in buckets.items()}
+        self._cell_geometry: dict[tuple[int, int], tuple] = {}
+
+    def _segments(self, cand: np.ndarray) -> tuple:
+        """Segments ``cand``: (indices, start points, start-to-end vectors, squared lengths)."""
+        a = self._seg_a[cand]
+        return cand, a, self._seg_b[cand] - a, self._seg_len2[cand]

@@ -15,7 +15,7 @@ import dataclasses
 import functools
 import json
 import time
-from collections import Counter
+from collections import Counter, deque
 from pathlib import Path
 from typing import Callable
 
@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 
 from rvc.config import Scenario
-from rvc.control.rcm_trajectory import rcm_error_m
+from rvc.control.rcm_trajectory import rcm_distance_m
 from rvc.procedure.loop import ProcedureLoop
 from rvc.procedure.navigation import Phase, ProcedureParams
 from rvc.sim.microscope import project
@@ -164,29 +164,35 @@ class TrialRecorder:
         self.speed_max = 0.0  # speed of the robot's tip (true joints, no tissue) over 20 ms windows, m/s
         self.stop_tip = None  # that tip when the procedure stopped (aborted or E-stopped)
         self.after_stop_max = 0.0  # its largest travel since, m
-        self._trail: list[tuple[float, np.ndarray]] = []
+        self._trail: deque[tuple[float, np.ndarray]] = deque()  # (t, true tip) over the last 20 ms
 
     def tick(self) -> None:
+        """After every control tick: the truth's speed, motion after a stop, RCM error, first contact, puncture
+        (read from the world's state at once, not a whole :meth:`SimWorld.truth`: this runs at 250 Hz)."""
         w = self.world
-        g = w.truth()
+        t, tissue = w.clock.now(), w.tissue.state
         pose = w.tip_pose
         p = pose.translation.copy()
-        self._trail = [(t, x) for t, x in self._trail if g.t - t <= 0.02] + [(g.t, p)]
-        if g.t - self._trail[0][0] >= 0.015:
-            self.speed_max = max(self.speed_max, float(np.linalg.norm(p - self._trail[0][1]) / (g.t - self._trail[0][0])))
+        trail = self._trail
+        while trail and t - trail[0][0] > 0.02:
+            trail.popleft()
+        trail.append((t, p))
+        if t - trail[0][0] >= 0.015:
+            self.speed_max = max(self.speed_max, float(np.linalg.norm(p - trail[0][1]) / (t - trail[0][0])))
         if self.loop.state.phase in (Phase.ABORTED, Phase.ESTOPPED):
             if self.stop_tip is None:
                 self.stop_tip = p
             self.after_stop_max = max(self.after_stop_max, float(np.linalg.norm(p - self.stop_tip)))
         if self.loop.state.rcm_m is not None and self.loop.state.phase not in (Phase.IDLE, Phase.READY):
-            self.rcm_max = max(self.rcm_max, rcm_error_m(pose.translation, pose.rotation, self.loop.state.rcm_m))
-        if self.contact_kin is None and g.contact and self.loop.state.contact_armed:
-            self.contact_kin, self.contact_t, self.contact_px = pose.translation.copy(), g.t, g.tip_px.copy()
+            self.rcm_max = max(self.rcm_max, rcm_distance_m(p, pose.rotation[:, 2], self.loop.state.rcm_m))
+        if self.contact_kin is None and tissue.phase != "free" and self.loop.state.contact_armed:
+            self.contact_kin, self.contact_t, self.contact_px = p.copy(), t, w.truth().tip_px.copy()
             if self.target_m is not None:  # moved with the eye; seen by the microscope as it is now (zoomed, bumped)
-                self.contact_goal_px = project(w.camera_state, (self.target_m + w.eye_offset(g.t))[None])[0]
-        if g.punctured and not self._punctured:
-            self.puncture_kin = pose.translation.copy()
-        self._punctured = g.punctured
+                self.contact_goal_px = project(w.camera_state, (self.target_m + w.eye_offset(t))[None])[0]
+        punctured = tissue.puncture_time is not None
+        if punctured and not self._punctured:
+            self.puncture_kin = p.copy()
+        self._punctured = punctured
 
     def frame(self) -> None:
         self.truth_rows.append(self.world.truth().as_json())
