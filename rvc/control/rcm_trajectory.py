@@ -61,7 +61,7 @@ def rcm_error_m(p, R, p_rcm) -> float:
 
 def rcm_distance_m(p: np.ndarray, r_z: np.ndarray, p_rcm: np.ndarray) -> float:
     """:func:`rcm_error_m` of float arrays already known good (a kinematic pose's position and tool axis z):
-    the control ticks' path, without the checks (a tenth of the time)."""
+    the control ticks' path, without the checks (3 us against 18)."""
     d = p_rcm - p
     return float(np.linalg.norm(d - r_z * (r_z @ d)))
 
