@@ -104,25 +104,22 @@ class Eye:
         number ``vessel``), searched within ``GRID_M`` of the point; ``None`` when none is that close."""
         p = np.asarray(xy, float)[:2]
         cell = tuple(np.floor((p - self.center_xy) / GRID_M).astype(int))
-        if kind is None and vessel is None:  # the mechanics' query, every tick on the tissue: the cell's
-            geometry = self._cell_geometry.get(cell)  # segments gathered once
+        cand = self._grid.get(cell)
+        if cand is None:
+            return None
+        if kind is None and vessel is None:  # the mechanics' query, every tick on the tissue: gathered once a cell
+            geometry = self._cell_geometry.get(cell)
             if geometry is None:
-                cand = self._grid.get(cell)
-                if cand is None:
-                    return None
                 geometry = self._cell_geometry[cell] = self._segments(cand)
-            cand, a, d, len2 = geometry
         else:
-            cand = self._grid.get(cell)
-            if cand is None:
-                return None
             if kind is not None:
                 cand = cand[self._seg_kind[cand] == kind]
             if vessel is not None:
                 cand = cand[self._seg_vessel[cand] == vessel]
             if len(cand) == 0:
                 return None
-            cand, a, d, len2 = self._segments(cand)
+            geometry = self._segments(cand)
+        cand, a, d, len2 = geometry
         t = np.clip(np.einsum("ij,ij->i", p - a, d) / len2, 0.0, 1.0)
         proj = a + t[:, None] * d
         dist = np.hypot(*(p - proj).T)
