@@ -19,6 +19,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from rvc.perception.weights import WeightsError, load_tensors, save_tensors
@@ -102,4 +103,19 @@ def quantized(net: nn.Module, ranges_file: Path) -> nn.Module:
                            f"{type(net).__name__} ones (retrained?): rerun `rvc quantize`")
     prepared.load_state_dict(ranges, strict=False)
     with _fx_quantization() as (_, _, convert_fx):
-        return convert_fx(prepared)
+        converted = convert_fx(prepared)
+    for node in converted.graph.nodes:
+        if node.op == "call_function" and node.target is F.interpolate:
+            node.target = _interpolate_through_float
+    converted.recompile()
+    return converted
+
+
+def _interpolate_through_float(x: torch.Tensor, *args, **kwargs) -> torch.Tensor:
+    """``F.interpolate`` of a quantised tensor computed in float and rounded back to its scale and
+    zero point: the quantised kernel's result up to one step of rounding, in a fifth of its time (x86
+    kernel on channels-last maps, session 38: 1.6 ms of the tip network's 6.7 on a 128 px crop)."""
+    if not x.is_quantized:
+        return F.interpolate(x, *args, **kwargs)
+    y = F.interpolate(x.dequantize(), *args, **kwargs)
+    return torch.quantize_per_tensor(y, x.q_scale(), x.q_zero_point(), x.dtype)
