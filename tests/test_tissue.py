@@ -117,6 +117,27 @@ def test_double_puncture_is_reachable_and_recorded():
     assert st.tip[2] < st.puncture_tip[2]
 
 
+def test_a_tip_dragged_from_the_retina_onto_a_vein_then_pushed_forward_tents_that_vein():
+    eye, vessel, p, axis = _setup()
+    heading = axis[:2] / np.linalg.norm(axis[:2])
+    side = np.array([-heading[1], heading[0]])
+    r = float(vessel.radius.mean())
+    q = p + side * (r + 60e-6)  # bare retina beside the vein
+    assert eye.nearest_vessel(q).distance > eye.nearest_vessel(q).radius
+    mech = NeedleTissue(eye, EyeConfig(), NeedleConfig())
+    z, t = _lower_to_contact(mech, eye, q, axis)
+    assert mech.state.vessel == -1
+    k = np.array([q[0], q[1], z - 5e-6])
+    while np.dot(k[:2] - p, side) > 0:  # dragged sideways (and a little back) onto the vein, pressed all along
+        k[:2] -= STEP * side + 0.05 * STEP * heading
+        k[2] = min(k[2], eye.surface_z(k[:2]) - 5e-6)
+        t += 1e-3
+        mech.step(k, axis, ZERO, t)
+    assert mech.state.phase == CONTACT and mech.state.vessel == eye.vessels.index(vessel) and not mech.state.damage
+    _insert_to_puncture(mech, k, axis, t)
+    assert mech.state.phase == LUMEN and not mech.state.damage
+
+
 def test_cutting_into_bare_retina_is_damage():
     eye, vessel, p, axis = _setup()
     # find bare retina: a point at least 300 um from every vessel

@@ -116,12 +116,10 @@ class NeedleTissue:
             self._release_contact()
             return p
         if s.phase == FREE:
-            s.phase, s.contact_xy = CONTACT, p[:2].copy()
-            s.contact_time = t
-            hit = eye.nearest_vessel(p[:2])
-            s.vessel = hit.index if hit is not None and hit.distance < hit.radius else -1
-            self._cut_origin = p.copy()
-            self._skid_side = 1.0 if self._side_slope(p[:2], heading) >= 0 else -1.0
+            s.phase, s.contact_time = CONTACT, t
+            self._touch(p, heading, landed=True)
+        elif s.phase == CONTACT and float(np.dot(p[:2] - self._cut_origin[:2], heading)) <= 0.0:
+            self._touch(p, heading)  # nothing cut, and the tip slid back or sideways: it touches where it is now
         s.press = max(press, 0.0)
         s.cut = max(float(np.dot(p[:2] - self._cut_origin[:2], heading)), 0.0)
         vessel = eye.vessels[s.vessel] if s.vessel >= 0 else None
@@ -152,6 +150,20 @@ class NeedleTissue:
         reach = np.sqrt(max(self.tip_segment_m**2 - (elbow[2] - rest_z) ** 2 - lateral**2, 0.0))
         tip_xy = elbow[:2] + reach * heading + lateral * np.array([-heading[1], heading[0]])
         return np.array([*tip_xy, rest_z]) - s.lag * n
+
+    def _touch(self, p, heading, landed: bool = False) -> None:
+        """The pressed tip touches the tissue at ``p`` (eye frame): the cut is measured from there, on the
+        vessel under it.  Again whenever the tip, still cutting nothing, slides back or sideways: a tip
+        dragged onto a vein and then pushed along the needle tents that vein's wall (the vessel of its first
+        touch kept, a needle dragged back onto the vein from the bare retina beside it pushed forward without
+        ever tenting it).  The skid side is the side the tip ``landed`` on, chosen again on each new vessel."""
+        s, eye = self.state, self.eye
+        s.contact_xy, self._cut_origin = p[:2].copy(), p.copy()
+        hit = eye.nearest_vessel(p[:2])
+        vessel = hit.index if hit is not None and hit.distance < hit.radius else -1
+        if landed or vessel != s.vessel:
+            s.vessel = vessel
+            self._skid_side = 1.0 if self._side_slope(p[:2], heading) >= 0 else -1.0
 
     def _puncture(self, p, n, vessel, t):
         s = self.state
