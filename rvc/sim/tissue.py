@@ -13,7 +13,9 @@ the undeflected tip would be, from the robot's true joints) and the tip axis.
   (paper, contact detection).  Bending past ``max_deflection_um`` breaks the
   tip: damage.
 - Cutting needs motion along the needle: the forward *horizontal* travel
-  since contact along the needle's heading (``cut``).  Pure lowering along Z
+  along the needle's heading (``cut``) since the tip touched where it is (a
+  pressed tip that slides back or sideways without cutting touches anew, on
+  whatever vessel is under it).  Pure lowering along Z
   only presses (the paper's observation that lowering pushes the vein but
   does not injure it).  On a vein the wall tents with ``cut``; the true tip
   lags the kinematic one by up to ``release_jump`` (stored deflection); when
@@ -52,7 +54,7 @@ class TissueState:
     tip: np.ndarray = field(default_factory=lambda: np.zeros(3))  # true tip, world m
     deflection: np.ndarray = field(default_factory=lambda: np.zeros(3))  # true - kinematic tip
     press: float = 0.0  # kinematic tip below the unloaded surface, m
-    cut: float = 0.0  # forward travel along the needle heading since contact, m
+    cut: float = 0.0  # forward travel along the needle heading since the tip touched where it is, m
     contact_xy: np.ndarray | None = None  # eye frame
     vessel: int = -1  # vessel under the contact, -1 for bare retina
     dimple_depth: float = 0.0
