@@ -128,9 +128,9 @@ def test_each_lowering_step_takes_a_share_of_a_drift_within_drift_px_out_in_xy()
     np.testing.assert_allclose(J @ cmds[-1].waypoint[:2], [-(P.lowering_servo_gain + ki) * 0.6, 0.0], atol=1e-9)
     assert cmds[-1].waypoint[2] == pytest.approx(0.96e-3 - P.eta_m)
     # a larger drift, still within drift_px: the share is capped, the integral is not
-    s, cmds = run(s, [obs(0.8 + 0.1 * k, px=(320.0, 241.8), xyz=(0, 0, 0.92e-3)) for k in range(3)])
+    s, cmds = run(s, [obs(0.8 + 0.1 * k, px=(320.0, 241.2), xyz=(0, 0, 0.92e-3)) for k in range(3)])
     assert s.phase is Phase.LOWER
-    np.testing.assert_allclose(J @ cmds[-1].waypoint[:2], [-ki * 0.6, -P.lowering_servo_max_px - ki * 1.8], atol=1e-9)
+    np.testing.assert_allclose(J @ cmds[-1].waypoint[:2], [-ki * 0.6, -P.lowering_servo_max_px - ki * 1.2], atol=1e-9)
     with pytest.raises(ValueError, match="lowering_servo_gain must be at most 1"):
         ProcedureParams(lowering_servo_gain=1.5)
     with pytest.raises(ValueError, match="lowering_servo_max_px must be finite and > 0"):
@@ -158,8 +158,10 @@ def test_the_lowering_takes_a_steady_drift_out_and_keeps_what_it_learnt_for_the_
     s, cmds = run(s, [obs(t + 0.2, request="start")] + [obs(t + 0.2 + 0.1 * k) for k in range(1, 3)])
     assert s.phase is Phase.LOWER and s.lowering_drift == tuple(learnt)
     np.testing.assert_allclose(J @ cmds[-1].waypoint[:2], J @ learnt * P.eta_m, atol=1e-9)
-    # a feed-forward past lowering_drift_max is capped there
+    # a doubtful estimate teaches it nothing; a feed-forward past lowering_drift_max is capped there
     s, _ = lowering()
+    s, _ = run(s, [obs(0.4 + 0.1 * k, px=(320.6, 240.0), xyz=(0, 0, 0.96e-3), conf=0.3) for k in range(3)])
+    assert s.lowering_drift == (0.0, 0.0)
     s, _ = run(s, [obs(0.4 + 0.1 * k, px=(321.9, 240.0), xyz=(0, 0, 0.96e-3)) for k in range(3)],
                dataclasses.replace(P, lowering_drift_gain=50.0))
     assert np.linalg.norm(s.lowering_drift) == pytest.approx(P.lowering_drift_max)

@@ -65,9 +65,11 @@ class ProcedureParams:
     # Jacobian): a proportional share alone trails a steady drift by about one step's worth.  At the first
     # true contact of 117 trials over four campaigns (session 38, the paper protocol, eight eyes, tilted, small
     # veins) the estimate sat 0.33 px behind the goal and 0.31 px to the needle's left (means; every scenario
-    # alike), the true tip 0.54 behind and 0.60 left
+    # alike), the true tip 0.54 behind and 0.60 left.  Only estimates at least broyden_min_confidence teach it:
+    # a site tracked at 0.2-0.4 confidence, its estimate scattering by 2-4 px, integrated its scatter up to the
+    # cap and lifted off and re-aligned 23 times (a paper campaign, session 38)
     lowering_drift_gain: float = 0.3
-    lowering_drift_max: float = 0.15  # that feed-forward at most this much XY per metre of lowering
+    lowering_drift_max: float = 0.1  # that feed-forward at most this much XY per metre of lowering
     # an estimate this far from the goal while lowering is a jump of the tracker, not the tip, for up to
     # max_jump_frames frames in a row (then it is taken as the tip: a drift).  In the lowerings of four campaigns
     # (session 35: paper, eight eyes, tilted, small veins) 235 of the 294 frames this far off had the true tip
@@ -658,7 +660,8 @@ def _lower_on(state: NavState, obs: Observation, params: ProcedureParams, off: n
     share = 0.0 if n == 0 else min(params.lowering_servo_gain, params.lowering_servo_max_px / n)
     goal = current_goal(state, obs)
     dxy = servo_step(state.servo, goal, goal + share * off, params.servo, params.max_align_step_m)
-    if n > 0:  # the drift's integral: this step's settled error, as robot XY per metre of lowering
+    if n > 0 and obs.tip.confidence >= params.broyden_min_confidence:  # the drift's integral: this step's settled
+        # error, as robot XY per metre of lowering
         learnt = np.asarray(state.lowering_drift) + params.lowering_drift_gain * servo_step(
             state.servo, goal, goal + off, params.servo, params.max_align_step_m) / params.eta_m
         scale = min(1.0, params.lowering_drift_max / max(float(np.linalg.norm(learnt)), 1e-12))
