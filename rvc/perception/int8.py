@@ -113,8 +113,9 @@ def quantized(net: nn.Module, ranges_file: Path) -> nn.Module:
 
 def _interpolate_through_float(x: torch.Tensor, *args, **kwargs) -> torch.Tensor:
     """``F.interpolate`` of a quantised tensor computed in float and rounded back to its scale and
-    zero point: the quantised kernel's result up to one step of rounding, in a fifth of its time (x86
-    kernel on channels-last maps, session 38: 1.6 ms of the tip network's 6.7 on a 128 px crop)."""
+    zero point: the quantised kernel's result up to one step of rounding, in a fifth of its time (the x86
+    kernel on channels-last maps; session 38, one thread: the tip network's five upsamplings on a 128 px
+    crop 1.58 ms against 0.32, the whole network 0.89 of its time on a crop, 0.80 on a whole frame)."""
     if not x.is_quantized:
         return F.interpolate(x, *args, **kwargs)
     y = F.interpolate(x.dequantize(), *args, **kwargs)
