@@ -137,9 +137,9 @@ def test_each_lowering_step_takes_a_share_of_a_drift_within_drift_px_out_in_xy()
         ProcedureParams(lowering_servo_max_px=0.0)
 
 
-def test_the_lowering_takes_a_steady_drift_out_and_keeps_what_it_learnt_for_the_next_procedure():
+def test_the_lowering_takes_a_steady_drift_out_and_the_next_procedure_learns_its_own():
     """A tip walking a steady 0.4 px per eta step (the microscope's tilt) leaves a proportional share a step's
-    worth behind; the integral takes it out, and the next procedure's first step already carries it."""
+    worth behind; the integral takes it out, and the next procedure starts learning from zero."""
     s, _ = lowering()
     J, goal, walk = LEARNT.J, np.array([320.0, 240.0]), np.array([0.4, 0.0])
     px, z, t, errors = goal.copy(), 0.96e-3, 0.4, []
@@ -156,8 +156,8 @@ def test_the_lowering_takes_a_steady_drift_out_and_keeps_what_it_learnt_for_the_
     s = nav.step(s, obs(t, request="stop"), P)[0]
     s = nav.set_rcm(nav.set_goal(nav.step(s, obs(t + 0.1, request="reset"), P)[0], (320.0, 240.0)), np.zeros(3))
     s, cmds = run(s, [obs(t + 0.2, request="start")] + [obs(t + 0.2 + 0.1 * k) for k in range(1, 3)])
-    assert s.phase is Phase.LOWER and s.lowering_drift == tuple(learnt)
-    np.testing.assert_allclose(J @ cmds[-1].waypoint[:2], J @ learnt * P.eta_m, atol=1e-9)
+    assert s.phase is Phase.LOWER and s.lowering_drift == (0.0, 0.0)
+    np.testing.assert_allclose(cmds[-1].waypoint[:2], 0.0, atol=1e-12)
     # a doubtful estimate teaches it nothing; a feed-forward past lowering_drift_max is capped there
     s, _ = lowering()
     s, _ = run(s, [obs(0.4 + 0.1 * k, px=(320.6, 240.0), xyz=(0, 0, 0.96e-3), conf=0.3) for k in range(3)])

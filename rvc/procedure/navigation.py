@@ -61,13 +61,16 @@ class ProcedureParams:
     lowering_servo_gain: float = 0.5
     lowering_servo_max_px: float = 0.5
     # ... and every eta step carries a feed-forward of the drift that the steps before it left, learnt as the
-    # integral of their settled errors (robot XY per metre of lowering, kept from site to site like the
-    # Jacobian): a proportional share alone trails a steady drift by about one step's worth.  At the first
+    # integral of their settled errors (robot XY per metre of lowering, from zero at each Start): a
+    # proportional share alone trails a steady drift by about one step's worth.  At the first
     # true contact of 117 trials over four campaigns (session 38, the paper protocol, eight eyes, tilted, small
     # veins) the estimate sat 0.33 px behind the goal and 0.31 px to the needle's left (means; every scenario
     # alike), the true tip 0.54 behind and 0.60 left.  Only estimates at least broyden_min_confidence teach it:
     # a site tracked at 0.2-0.4 confidence, its estimate scattering by 2-4 px, integrated its scatter up to the
-    # cap and lifted off and re-aligned 23 times (a paper campaign, session 38)
+    # cap and lifted off and re-aligned 23 times (a paper campaign, session 38).  Kept from site to site (like
+    # the Jacobian) it placed the median site 0.9-2.6 um closer over the four scenarios, but a drift learnt at
+    # one site was wrong at the next: 54 % more drifts, 20 insertion retries against 5 (their contacts taken in
+    # free space by the drift rules), 107 / 120 against 110
     lowering_drift_gain: float = 0.3
     lowering_drift_max: float = 0.1  # that feed-forward at most this much XY per metre of lowering
     # an estimate this far from the goal while lowering is a jump of the tracker, not the tip, for up to
@@ -385,7 +388,7 @@ def step(state: NavState, obs: Observation, params: ProcedureParams) -> tuple[Na
                        graze_lifts=0, start_xy=(float(obs.tip_xyz[0]), float(obs.tip_xyz[1])),
                        rearm=False, insert_from=None,
                        servo=restart_reference(state.servo), recent_px=(), contact_armed=False,
-                       drift_z=None, first_drift_z=None, lifting=False,
+                       drift_z=None, first_drift_z=None, lifting=False, lowering_drift=(0.0, 0.0),
                        probe=())  # a probe cut short by a stop starts over
     if req == "retract":
         if state.phase not in (Phase.HOLD, Phase.ABORTED):
