@@ -119,52 +119,21 @@ def test_aligned_lowers_in_eta_steps_and_realigns_on_drift():
 
 def test_each_lowering_step_takes_a_share_of_a_drift_within_drift_px_out_in_xy():
     """The microscope's tilt against robot Z walks the tip in the image as the needle lowers: every eta step
-    also servos lowering_servo_gain of the settled drift out, at most lowering_servo_max_px a step, and feeds
-    forward lowering_drift_gain of the settled drifts so far (their integral)."""
+    also servos lowering_servo_gain of the settled drift out, at most lowering_servo_max_px a step."""
     s, _ = lowering()
-    J, ki = LEARNT.J, P.lowering_drift_gain
+    J = LEARNT.J
     s, cmds = run(s, [obs(0.4 + 0.1 * k, px=(320.6, 240.0), xyz=(0, 0, 0.96e-3)) for k in range(3)])
     assert s.phase is Phase.LOWER and cmds[-1].motion == "move"
-    np.testing.assert_allclose(J @ cmds[-1].waypoint[:2], [-(P.lowering_servo_gain + ki) * 0.6, 0.0], atol=1e-9)
+    np.testing.assert_allclose(J @ cmds[-1].waypoint[:2], [-P.lowering_servo_gain * 0.6, 0.0], atol=1e-9)
     assert cmds[-1].waypoint[2] == pytest.approx(0.96e-3 - P.eta_m)
-    # a larger drift, still within drift_px: the share is capped, the integral is not
-    s, cmds = run(s, [obs(0.8 + 0.1 * k, px=(320.0, 241.2), xyz=(0, 0, 0.92e-3)) for k in range(3)])
+    # a larger drift, still within drift_px: the step is capped
+    s, cmds = run(s, [obs(0.8 + 0.1 * k, px=(320.0, 241.8), xyz=(0, 0, 0.92e-3)) for k in range(3)])
     assert s.phase is Phase.LOWER
-    np.testing.assert_allclose(J @ cmds[-1].waypoint[:2], [-ki * 0.6, -P.lowering_servo_max_px - ki * 1.2], atol=1e-9)
+    np.testing.assert_allclose(J @ cmds[-1].waypoint[:2], [0.0, -P.lowering_servo_max_px], atol=1e-9)
     with pytest.raises(ValueError, match="lowering_servo_gain must be at most 1"):
         ProcedureParams(lowering_servo_gain=1.5)
     with pytest.raises(ValueError, match="lowering_servo_max_px must be finite and > 0"):
         ProcedureParams(lowering_servo_max_px=0.0)
-
-
-def test_the_lowering_takes_a_steady_drift_out_and_the_next_procedure_learns_its_own():
-    """A tip walking a steady 0.4 px per eta step (the microscope's tilt) leaves a proportional share a step's
-    worth behind; the integral takes it out, and the next procedure starts learning from zero."""
-    s, _ = lowering()
-    J, goal, walk = LEARNT.J, np.array([320.0, 240.0]), np.array([0.4, 0.0])
-    px, z, t, errors = goal.copy(), 0.96e-3, 0.4, []
-    for _ in range(12):
-        px = px + walk
-        s, cmds = run(s, [obs(t + 0.1 * k, px=tuple(px), xyz=(0, 0, z)) for k in range(3)])
-        assert s.phase is Phase.LOWER and cmds[-1].motion == "move"
-        errors.append(float(np.linalg.norm(px - goal)))
-        px = px + J @ cmds[-1].waypoint[:2]  # the robot's XY moved the tip in the image
-        z, t = cmds[-1].waypoint[2], t + 0.4
-    assert errors[0] == pytest.approx(0.4) and errors[-1] < 0.05  # P alone settles at 0.4 px
-    learnt = np.asarray(s.lowering_drift)
-    np.testing.assert_allclose(J @ learnt * P.eta_m, -walk, atol=0.02)  # robot XY per metre of lowering
-    s = nav.step(s, obs(t, request="stop"), P)[0]
-    s = nav.set_rcm(nav.set_goal(nav.step(s, obs(t + 0.1, request="reset"), P)[0], (320.0, 240.0)), np.zeros(3))
-    s, cmds = run(s, [obs(t + 0.2, request="start")] + [obs(t + 0.2 + 0.1 * k) for k in range(1, 3)])
-    assert s.phase is Phase.LOWER and s.lowering_drift == (0.0, 0.0)
-    np.testing.assert_allclose(cmds[-1].waypoint[:2], 0.0, atol=1e-12)
-    # a doubtful estimate teaches it nothing; a feed-forward past lowering_drift_max is capped there
-    s, _ = lowering()
-    s, _ = run(s, [obs(0.4 + 0.1 * k, px=(320.6, 240.0), xyz=(0, 0, 0.96e-3), conf=0.3) for k in range(3)])
-    assert s.lowering_drift == (0.0, 0.0)
-    s, _ = run(s, [obs(0.4 + 0.1 * k, px=(321.9, 240.0), xyz=(0, 0, 0.96e-3)) for k in range(3)],
-               dataclasses.replace(P, lowering_drift_gain=50.0))
-    assert np.linalg.norm(s.lowering_drift) == pytest.approx(P.lowering_drift_max)
 
 
 def test_a_tracker_jump_while_lowering_is_not_a_drift_unless_it_lasts():

@@ -60,19 +60,6 @@ class ProcedureParams:
     # tolerance left in the placement, 0.6 px over a median lowering of 120 um, always to the same side
     lowering_servo_gain: float = 0.5
     lowering_servo_max_px: float = 0.5
-    # ... and every eta step carries a feed-forward of the drift that the steps before it left, learnt as the
-    # integral of their settled errors (robot XY per metre of lowering, from zero at each Start): a
-    # proportional share alone trails a steady drift by about one step's worth.  At the first
-    # true contact of 117 trials over four campaigns (session 38, the paper protocol, eight eyes, tilted, small
-    # veins) the estimate sat 0.33 px behind the goal and 0.31 px to the needle's left (means; every scenario
-    # alike), the true tip 0.54 behind and 0.60 left.  Only estimates at least broyden_min_confidence teach it:
-    # a site tracked at 0.2-0.4 confidence, its estimate scattering by 2-4 px, integrated its scatter up to the
-    # cap and lifted off and re-aligned 23 times (a paper campaign, session 38).  Kept from site to site (like
-    # the Jacobian) it placed the median site 0.9-2.6 um closer over the four scenarios, but a drift learnt at
-    # one site was wrong at the next: 54 % more drifts, 20 insertion retries against 5 (their contacts taken in
-    # free space by the drift rules), 107 / 120 against 110
-    lowering_drift_gain: float = 0.3
-    lowering_drift_max: float = 0.1  # that feed-forward at most this much XY per metre of lowering
     # an estimate this far from the goal while lowering is a jump of the tracker, not the tip, for up to
     # max_jump_frames frames in a row (then it is taken as the tip: a drift).  In the lowerings of four campaigns
     # (session 35: paper, eight eyes, tilted, small veins) 235 of the 294 frames this far off had the true tip
@@ -302,7 +289,6 @@ class NavState:
     jump_frames: int = 0  # lowering frames in a row whose estimate jumped lowering_jump_px from the goal
     start_xy: tuple[float, float] | None = None  # kinematic tip XY at Start (the servo's travel is bounded from it)
     rearm: bool = False  # the next lowering takes a new NCC template (after a retry)
-    lowering_drift: tuple[float, float] = (0.0, 0.0)  # robot XY per metre of lowering fed forward (_eta_step)
     message: str = ""
     event: str | None = None  # what happened on the last step, for logs and notifications
 
@@ -388,7 +374,7 @@ def step(state: NavState, obs: Observation, params: ProcedureParams) -> tuple[Na
                        graze_lifts=0, start_xy=(float(obs.tip_xyz[0]), float(obs.tip_xyz[1])),
                        rearm=False, insert_from=None,
                        servo=restart_reference(state.servo), recent_px=(), contact_armed=False,
-                       drift_z=None, first_drift_z=None, lifting=False, lowering_drift=(0.0, 0.0),
+                       drift_z=None, first_drift_z=None, lifting=False,
                        probe=())  # a probe cut short by a stop starts over
     if req == "retract":
         if state.phase not in (Phase.HOLD, Phase.ABORTED):
@@ -495,7 +481,7 @@ def _align(state: NavState, obs: Observation, params: ProcedureParams):
         z0 = state.lower_start_z if state.lower_start_z is not None else float(obs.tip_xyz[2])
         state = _enter(state, Phase.LOWER, obs.t, "aligned" if start_contact else "realigned",
                        contact_armed=True, lower_start_z=z0, servo=restart_reference(state.servo), rearm=False)
-        return _move(state, obs.tip_xyz + _eta_step(state, params, np.zeros(2)), _lowering_speed(state, params),
+        return _move(state, obs.tip_xyz - np.array([0, 0, params.eta_m]), _lowering_speed(state, params),
                      start_contact=start_contact, restart_slide=True)
     return _servo_move(_damped(state, goal - median, params), obs, median, params)
 
@@ -663,24 +649,11 @@ def _lower_on(state: NavState, obs: Observation, params: ProcedureParams, off: n
     share = 0.0 if n == 0 else min(params.lowering_servo_gain, params.lowering_servo_max_px / n)
     goal = current_goal(state, obs)
     dxy = servo_step(state.servo, goal, goal + share * off, params.servo, params.max_align_step_m)
-    if n > 0 and obs.tip.confidence >= params.broyden_min_confidence:  # the drift's integral: this step's settled
-        # error, as robot XY per metre of lowering
-        learnt = np.asarray(state.lowering_drift) + params.lowering_drift_gain * servo_step(
-            state.servo, goal, goal + off, params.servo, params.max_align_step_m) / params.eta_m
-        scale = min(1.0, params.lowering_drift_max / max(float(np.linalg.norm(learnt)), 1e-12))
-        state = dataclasses.replace(state, lowering_drift=(float(learnt[0] * scale), float(learnt[1] * scale)))
-    step = _eta_step(state, params, dxy)
+    step = np.array([dxy[0], dxy[1], -params.eta_m])
     if not params.mpc:
         return _move(state, obs.tip_xyz + step, speed)
     wp = (obs.tip_xyz if state.waypoint is None else state.waypoint) + step
     return dataclasses.replace(state, waypoint=wp, waypoint_t=obs.t), Command("move", wp, speed)
-
-
-def _eta_step(state: NavState, params: ProcedureParams, dxy: np.ndarray) -> np.ndarray:
-    """One lowering step: eta down robot Z, the servo's XY ``dxy`` (m) and the drift's feed-forward
-    (``lowering_drift_gain``)."""
-    ff = np.asarray(state.lowering_drift) * params.eta_m
-    return np.array([dxy[0] + ff[0], dxy[1] + ff[1], -params.eta_m])
 
 
 def _contact(state: NavState, obs: Observation, params: ProcedureParams):
