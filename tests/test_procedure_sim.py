@@ -259,11 +259,16 @@ def test_a_realignment_during_the_lowering_restarts_the_tip_slide_cue(monkeypatc
 def test_a_first_alignment_that_drags_the_tip_on_the_retina_lifts_it_off_and_holds_in_the_lumen(monkeypatch):
     """Eye 2's first site with MPC (the paper protocol's trial 12): the retina rises toward the goal, and
     servoed at constant height the tip caught on it and was dragged in stick-slip until the insertion cut
-    into the retina (session 32).  With the grazing watch the tip is lifted off and the site holds."""
+    into the retina (session 32); since the mechanics let a tip dragged onto a vein tent it (session 38),
+    the drag itself pushes the tip into the vein unseen before the alignment ends.  With the grazing
+    watch the tip is lifted off and the site holds."""
     (t,) = run_eye(load_scenario(), eye=2, per_eye=1, mpc_from=0, detectors=oracle_detectors)
     events = [e for _, e, _ in t["events"]]
     assert "graze" in events and events.index("graze") < events.index("aligned")
     assert t["outcome"] == "hold" and t["in_lumen"] and not t["damage"] and not t["double_puncture"], t["message"]
     monkeypatch.setattr(GrazeWatch, "update", lambda self, *a: False)
     (blind,) = run_eye(load_scenario(), eye=2, per_eye=1, mpc_from=0, detectors=oracle_detectors)
-    assert "cut into the retina" in blind["damage"]
+    t0, aligned = blind["truth"][0]["t"], next(t for t, e, _ in blind["events"] if e == "aligned")
+    inserted = next(t for t, e, _ in blind["events"] if e == "insert")
+    assert next(g["t"] for g in blind["truth"] if g["phase"] != "free") - t0 < aligned  # dragged on the tissue
+    assert blind["damage"] or next(g["t"] for g in blind["truth"] if g["phase"] == "lumen") - t0 < inserted
