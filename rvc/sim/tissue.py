@@ -120,10 +120,14 @@ class NeedleTissue:
         if s.phase == FREE:
             s.phase, s.contact_time = CONTACT, t
             self._touch(p, heading, landed=True)
-        elif s.phase == CONTACT and float(np.dot(p[:2] - self._cut_origin[:2], heading)) <= 0.0:
-            self._touch(p, heading)  # nothing cut, and the tip slid back or sideways: it touches where it is now
+            ahead = 0.0
+        else:
+            ahead = float(np.dot(p[:2] - self._cut_origin[:2], heading))
+            if s.phase == CONTACT and ahead <= 0.0:  # nothing cut, the tip slid back or sideways
+                self._touch(p, heading)
+                ahead = 0.0
         s.press = max(press, 0.0)
-        s.cut = max(float(np.dot(p[:2] - self._cut_origin[:2], heading)), 0.0)
+        s.cut = max(ahead, 0.0)
         vessel = eye.vessels[s.vessel] if s.vessel >= 0 else None
         if s.cut > 0.0:
             if vessel is not None and vessel.kind == VEIN:
@@ -155,10 +159,10 @@ class NeedleTissue:
 
     def _touch(self, p, heading, landed: bool = False) -> None:
         """The pressed tip touches the tissue at ``p`` (eye frame): the cut is measured from there, on the
-        vessel under it.  Again whenever the tip, still cutting nothing, slides back or sideways: a tip
-        dragged onto a vein and then pushed along the needle tents that vein's wall (the vessel of its first
-        touch kept, a needle dragged back onto the vein from the bare retina beside it pushed forward without
-        ever tenting it).  The skid side is the side the tip ``landed`` on, chosen again on each new vessel."""
+        vessel under it.  Called again whenever the tip, still cutting nothing, slides back or sideways, so a
+        tip dragged from the bare retina onto a vein and then pushed along the needle tents that vein (with
+        the first touch's vessel kept, it pushed on without ever tenting it).  The skid side is the side the
+        tip ``landed`` on, chosen again on each new vessel."""
         s, eye = self.state, self.eye
         s.contact_xy, self._cut_origin = p[:2].copy(), p.copy()
         hit = eye.nearest_vessel(p[:2])
