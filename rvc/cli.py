@@ -734,7 +734,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--junction-share", type=float, default=0.0, help="tip: share of those near a vessel junction")
     e.add_argument("--set", default=None, help="puncture: score on this rendered held-out set (rvc dataset puncture --split heldout) instead of rendering fresh sequences")
     e.add_argument("--lower-speed", type=float, default=None, metavar="MM_S",
-                   help="contact: lower at this speed (mm/s; default the procedure's lower_speed_m_s)")
+                   help="contact: lower at this speed (mm/s; default 0.2, as the shipped card's data)")
     e.add_argument("--tracker-jitter", type=INDEX, default=None, metavar="SEED",
                    help="puncture --set: crops re-centred off the tip as the tracker's estimate scatters (seeded)")
     _add_precision(e)

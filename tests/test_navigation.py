@@ -10,7 +10,7 @@ from rvc.procedure import navigation as nav
 from rvc.procedure.navigation import Command, NavState, Observation, Phase, ProcedureParams
 from rvc.types import TipEstimate
 
-P = ProcedureParams(mpc=False, settle_frames=3)
+P = ProcedureParams(mpc=False, settle_frames=3, lower_speed_m_s=0.2e-3)  # lowered faster than it re-lowers after a drift
 AXIS = np.array([np.cos(np.radians(25)), 0.0, -np.sin(np.radians(25))])
 
 

@@ -108,11 +108,16 @@ class ProcedureParams:
     puncture_retreat_px: float = 4.0  # second puncture cue: the tip estimate falls this far back along the needle
     mpc: bool = True  # re-plan every cycle (and re-target the XY servo every frame)
     align_speed_m_s: float = 0.5e-3
-    lower_speed_m_s: float = 0.2e-3
+    # the MPC lowering as slow as the paper protocol's no-MPC one: at 0.2 mm/s its contacts were seen 31 um of Z past
+    # the true one (the tip-slide cue needs ~28 um of press, and its 5-frame median lags 2.5 frames more: 17 um at
+    # 0.2 mm/s) and its 5-frame drift median spanned 33 um of Z.  At 0.1 mm/s over the MPC trials of the four
+    # scenarios (60 trials, session 39): contact overshoot 33.3 / 40.9 / 38.4 / 27.1 um (paper protocol, eight
+    # eyes, tilted, small veins) against 43.7 / 45.0 / 41.2 at 0.2, placement 9.5 / 8.8 / 7.0 / 9.2 um against
+    # 11.7 / 10.2 / 9.4 (mean), the MPC trial 1.5 s longer (7.6 s against 6.1 on the paper protocol)
+    lower_speed_m_s: float = 0.1e-3
     # ... and at most this once the lowering has drifted (the surface is near: 37 of 50 first drifts in four
-    # campaigns came with the tip on the tissue, session 35).  A contact seen by a second drift there came 46 um
-    # past the true one (mean of 27) at 0.2 mm/s: the tip deflects 2 px some 28 um past it, and the 5-frame
-    # median lags ~2.5 frames more (17 um at 0.2 mm/s); without MPC, at 0.1 mm/s
+    # campaigns came with the tip on the tissue, session 35), where a lowering is set faster than it.  A contact
+    # seen by a second drift there came 46 um past the true one (mean of 27) at 0.2 mm/s
     relower_speed_m_s: float = 0.1e-3
     # slow: once the tip is in the lumen, 4-12 um more of push against the far wall puncture it; in the five
     # session-10 campaigns at 50 um/s, 12 of the 18 double punctures came 2-4 frames after the puncture,

@@ -27,7 +27,9 @@ from rvc.sim.scripted import pick_target
 from rvc.sim.world import GroundTruth, SimWorld
 from rvc.types import Frame
 
-LOWER_SPEED = ProcedureParams().lower_speed_m_s  # m/s along robot Z: the procedure's default
+# m/s along robot Z: the speed the contact and puncture data of the shipped cards were lowered at (the procedure's
+# default until session 39; it now lowers at 0.1 mm/s)
+LOWER_SPEED = 0.2e-3
 INSERT_SPEED = ProcedureParams().insert_speed_m_s  # m/s along the needle axis: the procedure's default
 INSERT_TRAVEL_M = 250e-6  # no puncture within this much insertion: a RuntimeError
 KEEP_BEFORE_S = 1.5  # a written event keeps its frames from this long before the insertion on
