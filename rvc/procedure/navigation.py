@@ -112,8 +112,9 @@ class ProcedureParams:
     # the true one (the tip-slide cue needs ~28 um of press, and its 5-frame median lags 2.5 frames more: 17 um at
     # 0.2 mm/s) and its 5-frame drift median spanned 33 um of Z.  At 0.1 mm/s over the MPC trials of the four
     # scenarios (60 trials, session 39): contact overshoot 33.3 / 40.9 / 38.4 / 27.1 um (paper protocol, eight
-    # eyes, tilted, small veins) against 43.7 / 45.0 / 41.2 at 0.2, placement 9.5 / 8.8 / 7.0 / 9.2 um against
-    # 11.7 / 10.2 / 9.4 (mean), the MPC trial 1.5 s longer (7.6 s against 6.1 on the paper protocol)
+    # eyes, tilted, small veins; means) against 43.7 / 40.4 / 39.6 / 37.2 at 0.2, placement 9.5 / 8.8 / 7.0 / 9.2
+    # against 11.7 / 9.9 / 8.0 / 9.2 um, 55 of 60 held in the lumen against 54; the MPC trial 1.5 s longer (7.6 s
+    # against 6.1 on the paper protocol)
     lower_speed_m_s: float = 0.1e-3
     # ... and at most this once the lowering has drifted (the surface is near: 37 of 50 first drifts in four
     # campaigns came with the tip on the tissue, session 35), where a lowering is set faster than it.  A contact
