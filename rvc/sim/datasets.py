@@ -75,6 +75,14 @@ def random_needle_joints(world: SimWorld, rng: np.random.Generator, vein_share: 
     return q
 
 
+def shadow_direction_px(world: SimWorld, point: np.ndarray) -> list[float]:
+    """Unit image direction from ``point`` toward its shadow: away from the light, along which the
+    renderer casts it (:mod:`rvc.sim.microscope`), as the microscope sees it."""
+    p = np.asarray(point, float)
+    d = np.diff(project(world.camera_state, np.stack([p, p - 1e-4 * world.renderer.light_dir])), axis=0)[0]
+    return [float(x) for x in d / np.linalg.norm(d)]
+
+
 def tip_samples(base: Scenario, n: int, seeds: range, start: int = 0, per_world: int = 30, vein_share: float = 0.0,
                 junction_share: float = 0.0):
     """Yield ``n`` (image RGB uint8, tip (u, v), meta) samples; worlds from ``seeds[start:]``;
@@ -100,7 +108,8 @@ def tip_samples(base: Scenario, n: int, seeds: range, start: int = 0, per_world:
             yield image, (float(u), float(v)), {"world_seed": seeds[k - 1], "height_um": height * 1e6,
                                                   "contact": world.tissue.state.phase != "free",
                                                   "over_vein": bool(hit is not None and hit.distance < hit.radius
-                                                                    and world.eye.vessels[hit.index].kind == VEIN)}
+                                                                    and world.eye.vessels[hit.index].kind == VEIN),
+                                                  "shadow_dir_px": shadow_direction_px(world, tip)}
             made += 1
 
 
