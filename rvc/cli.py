@@ -212,7 +212,7 @@ def _progress(label: str):
 
 
 def _tip_set(folder: Path, split: str, n: int, start: int = 0, vein_share: float = 0.0,
-             junction_share: float = 0.0) -> Path:
+             junction_share: float = 0.0, heights_um: tuple[float, float] | None = None) -> Path:
     """The rendered tip set at ``folder``, rendered first if it is not there."""
     from rvc.sim.datasets import HELDOUT_SEEDS, TRAIN_SEEDS, write_tip_set
 
@@ -220,15 +220,20 @@ def _tip_set(folder: Path, split: str, n: int, start: int = 0, vein_share: float
         return folder
     seeds = TRAIN_SEEDS if split == "train" else HELDOUT_SEEDS
     return write_tip_set(load_scenario(), folder, n, seeds, start, progress=_progress(f"render {split} tips"),
-                         vein_share=vein_share, junction_share=junction_share)
+                         vein_share=vein_share, junction_share=junction_share, heights_um=heights_um)
 
 
 def _site_shares(args) -> dict:
-    """``--vein-share`` and ``--junction-share``, checked before anything is rendered."""
+    """``--vein-share``, ``--junction-share`` and ``--heights``, checked before anything is rendered."""
     for name in ("vein_share", "junction_share"):
         if not 0.0 <= getattr(args, name) <= 1.0:
             raise ValueError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
-    return {"vein_share": args.vein_share, "junction_share": args.junction_share}
+    heights = args.heights
+    if heights is not None and not (-60.0 <= heights[0] < heights[1] <= 1600.0):
+        raise ValueError(f"--heights must be LO < HI within -60..1600 um (pressing in up to 60 um), got "
+                         f"{heights[0]:g} {heights[1]:g}")
+    return {"vein_share": args.vein_share, "junction_share": args.junction_share,
+            "heights_um": None if heights is None else (float(heights[0]), float(heights[1]))}
 
 
 def _dataset(args) -> int:
@@ -238,8 +243,9 @@ def _dataset(args) -> int:
         return _procedure_tip_set(args)
     n = args.n or 1500
     _tip_set(Path(args.out), args.split, n, args.start or 0, **_site_shares(args))
+    heights = "" if args.heights is None else f", tips {args.heights[0]:g}-{args.heights[1]:g} um over the tissue"
     print(f"tip set ({args.split}, {n} images, {100 * args.vein_share:.0f}% over veins along the needle, "
-          f"{100 * args.junction_share:.0f}% of those near a junction) in {args.out}")
+          f"{100 * args.junction_share:.0f}% of those near a junction{heights}) in {args.out}")
     return 0
 
 
@@ -324,12 +330,15 @@ def _train(args) -> int:
     torch.set_num_threads(args.threads)
     args.device = _device(args)
     if args.kind == "puncture":
+        if args.also:
+            raise ValueError("--also is for the tip network: the puncture network trains on one --data folder")
         return _train_puncture(args)
     data = Path(args.data)
     train_dir = _tip_set(data / "train", "train", args.n)
     facts = train_tip(train_dir, Path(args.out), steps=args.steps, batch=args.batch, seed=args.seed, lr=args.lr,
                       init=Path(args.init) if args.init else None, crop=args.crop,
-                      log=lambda m: print(m, flush=True), device=args.device)
+                      log=lambda m: print(m, flush=True), device=args.device,
+                      extra_dirs=tuple(Path(d) for d in args.also))
     print(json.dumps(facts))
     from rvc.perception.int8 import ranges_path
 
@@ -688,6 +697,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "procedure puts it, near a vein running along the needle (the rest anywhere in the field)")
     d.add_argument("--junction-share", type=float, default=0.0, help="tip: share of those vein sites within 0.15 mm "
                    "of where the vein meets another vessel")
+    d.add_argument("--heights", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                   help="tip: the tip's height over the tissue drawn uniformly from this range, um (negative: "
+                        "pressing in; default: the four bands pressing, 0-150, 150-600, 600-1600 um)")
     d.add_argument("--procedures", type=COUNT, default=None, metavar="EYES",
                    help="tip: frames of the autonomous procedure itself, six back to back on each of EYES eyes "
                    "(every 4th frame and every tracker miss over 4 px; --start offsets the eye numbers)")
@@ -705,6 +717,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("kind", choices=["tip", "puncture"])
     t.add_argument("--data", default=None, help="dataset folder, with train/ in it (tip: data/tip, rendered there "
                                                  "first if missing; puncture: data/puncture, from `rvc dataset puncture`)")
+    t.add_argument("--also", nargs="+", default=[], metavar="DIR",
+                   help="tip: more tip sets (folders with labels.jsonl, from `rvc dataset tip`) trained on with --data's")
     t.add_argument("--n", type=COUNT, default=None, help="training images (tip: 1500) or events (puncture: all)")
     t.add_argument("--steps", type=COUNT, default=None, help="tip: 1500, puncture: 3000 head, 700 full")
     t.add_argument("--seed", type=INDEX, default=0)
@@ -732,6 +746,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--vein-share", type=float, default=0.0, help="tip: share of images with the tip near a vein "
                    "running along the needle, as in a procedure (see rvc dataset tip)")
     e.add_argument("--junction-share", type=float, default=0.0, help="tip: share of those near a vessel junction")
+    e.add_argument("--heights", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                   help="tip: the tip's height over the tissue drawn uniformly from this range, um (negative: "
+                        "pressing in; default: the four bands pressing, 0-150, 150-600, 600-1600 um)")
     e.add_argument("--set", default=None, help="puncture: score on this rendered held-out set (rvc dataset puncture --split heldout) instead of rendering fresh sequences")
     e.add_argument("--lower-speed", type=float, default=None, metavar="MM_S",
                    help="contact: lower at this speed (mm/s; default 0.2, as the shipped card's data)")

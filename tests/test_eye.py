@@ -113,6 +113,20 @@ def test_junction_share_zero_draws_the_same_placements():
     assert not all(np.array_equal(x, y) for x, y in zip(a, c))
 
 
+def test_tip_heights_are_drawn_from_the_range_asked_for():
+    from rvc.config import load_scenario
+    from rvc.sim.datasets import random_needle_joints
+    from rvc.sim.world import SimWorld
+
+    world = SimWorld(load_scenario(), render=False)
+    heights = []
+    for k in range(40):
+        world.place_needle(random_needle_joints(world, np.random.default_rng(k), vein_share=0.5, heights_um=(-20, 50)))
+        tip = world.tissue.state.tip
+        heights.append(1e6 * (tip[2] - world.eye.surface_z(tip[:2])))
+    assert -20.5 < min(heights) < 0 < 50 - 10 < max(heights) < 50.5  # pressing (the tissue's rest surface) to 50 um up
+
+
 def test_clear_above_never_claims_a_point_at_or_below_the_surface():
     eye = Eye(EyeConfig(), 3)
     rng = np.random.default_rng(0)

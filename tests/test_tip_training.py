@@ -6,7 +6,7 @@ import torch
 
 from rvc.perception.tip_detector import TipDetector
 from rvc.perception.tip_net import TipNet
-from rvc.perception.tip_train import CROP, augment
+from rvc.perception.tip_train import CROP, augment, load_tip_set
 from rvc.perception.weights import SHARED_NETWORKS, WeightsError, load_weights, save_weights, shared_network
 from rvc.types import Frame
 
@@ -24,6 +24,21 @@ def test_augmented_label_follows_the_marked_pixel():
         w = g[ys, xs]
         centroid = np.array([(xs * w).sum(), (ys * w).sum()]) / w.sum()
         assert np.hypot(*(centroid - target)) < 1.0
+
+
+def test_tip_sets_load_together_in_order_and_a_folder_without_labels_is_named(tmp_path):
+    import json
+
+    import cv2
+
+    for name, value in (("a", 40), ("b", 200)):
+        (tmp_path / name).mkdir()
+        cv2.imwrite(str(tmp_path / name / "img_00000.png"), np.full((8, 8, 3), value, np.uint8))
+        (tmp_path / name / "labels.jsonl").write_text(json.dumps({"file": "img_00000.png", "u": value, "v": 1}) + "\n")
+    images, labels = load_tip_set(tmp_path / "a", tmp_path / "b")
+    assert [int(i[0, 0, 0]) for i in images] == [40, 200] and labels.tolist() == [[40, 1], [200, 1]]
+    with pytest.raises(ValueError, match="missing: no labels.jsonl"):
+        load_tip_set(tmp_path / "a", tmp_path / "missing")
 
 
 def test_weights_round_trip_and_bad_files(tmp_path):

@@ -96,6 +96,20 @@ def test_a_site_share_outside_0_1_is_refused_before_anything_is_rendered(argv, t
     assert not (tmp_path / "d").exists()
 
 
+@pytest.mark.parametrize("argv", [["dataset", "tip", "--heights", "50", "0"], ["eval", "tip", "--heights", "-100", "10"],
+                                  ["dataset", "tip", "--heights", "0", "2000"]])
+def test_a_height_range_outside_the_bands_is_refused_before_anything_is_rendered(argv, tmp_path, capsys):
+    assert main([*argv, "--out", str(tmp_path / "d")]) == 2
+    assert f"--heights must be LO < HI within -60..1600 um" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
+
+
+def test_more_tip_sets_are_for_the_tip_network_only(tmp_path, capsys):
+    assert main(["train", "puncture", "--data", str(tmp_path / "p"), "--also", str(tmp_path / "q"),
+                 "--out", str(tmp_path / "w.pt")]) == 2
+    assert "--also is for the tip network" in capsys.readouterr().err and not (tmp_path / "w.pt").exists()
+
+
 def test_the_simulated_click_takes_a_vein_within_60_degrees_when_none_runs_within_45(monkeypatch):
     from rvc.config import load_scenario
     from rvc.sim.world import SimWorld

@@ -25,13 +25,18 @@ from rvc.perception.weights import load_weights, save_weights
 CROP = 128  # the run-time tracking crop (rvc.perception.tip_detector)
 
 
-def load_tip_set(folder: Path) -> tuple[list[np.ndarray], np.ndarray]:
-    """Images (RGB uint8) and their (u, v) labels."""
-    rows = [json.loads(x) for x in (Path(folder) / "labels.jsonl").read_text().splitlines()]
-    if not rows:
-        raise ValueError(f"{folder}: empty tip set")
-    images = [cv2.cvtColor(cv2.imread(str(Path(folder) / r["file"])), cv2.COLOR_BGR2RGB) for r in rows]
-    return images, np.array([[r["u"], r["v"]] for r in rows], np.float32)
+def load_tip_set(*folders: Path) -> tuple[list[np.ndarray], np.ndarray]:
+    """Images (RGB uint8) and their (u, v) labels, of every tip set in ``folders`` together."""
+    images, labels = [], []
+    for folder in folders:
+        if not (Path(folder) / "labels.jsonl").is_file():
+            raise ValueError(f"{folder}: no labels.jsonl (a tip set from `rvc dataset tip`)")
+        rows = [json.loads(x) for x in (Path(folder) / "labels.jsonl").read_text().splitlines()]
+        if not rows:
+            raise ValueError(f"{folder}: empty tip set")
+        images += [cv2.cvtColor(cv2.imread(str(Path(folder) / r["file"])), cv2.COLOR_BGR2RGB) for r in rows]
+        labels += [[r["u"], r["v"]] for r in rows]
+    return images, np.array(labels, np.float32)
 
 
 def augment(image: np.ndarray, uv: np.ndarray, rng: np.random.Generator, crop: int = CROP):
@@ -58,9 +63,9 @@ def to_tensor(images: list[np.ndarray]) -> torch.Tensor:
 
 def train_tip(train_dir: Path, out: Path, steps: int, batch: int = 16, lr: float = 2e-3, seed: int = 0,
               log=print, init: Path | None = None, crop: int = CROP, bf16: bool | None = None,
-              device: str | torch.device | None = None) -> dict:
-    """Train from scratch (or continue from the weights ``init``) on ``crop`` px crops; save to
-    ``out``; return training facts.  ``bf16`` (None: where the device has it natively) runs the
+              device: str | torch.device | None = None, extra_dirs: tuple[Path, ...] = ()) -> dict:
+    """Train from scratch (or continue from the weights ``init``) on ``crop`` px crops of the tip sets
+    ``train_dir`` and ``extra_dirs`` together; save to ``out``; return training facts.  ``bf16`` (None: where the device has it natively) runs the
     forward pass under bfloat16 autocast, about 1.7 x faster per step on AMX; the loss and the
     weights stay float32.  ``device``: :func:`rvc.perception.device.resolve_device` (the
     augmentation stays on the CPU, the network steps on the device)."""
@@ -69,7 +74,7 @@ def train_tip(train_dir: Path, out: Path, steps: int, batch: int = 16, lr: float
         bf16 = bf16_supported() if device.type == "cpu" else torch.cuda.is_bf16_supported()
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    images, labels = load_tip_set(train_dir)
+    images, labels = load_tip_set(train_dir, *extra_dirs)
     net = (TipNet() if init is None else load_weights(TipNet(), init)).to(device)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.1)
@@ -94,5 +99,5 @@ def train_tip(train_dir: Path, out: Path, steps: int, batch: int = 16, lr: float
     save_weights(net, out)
     return {"steps": steps, "batch": batch, "crop": crop, "bf16": bf16, "device": describe(device), "lr": lr, "seed": seed,
             "init": None if init is None else str(init),
-            "train_images": len(images),
+            "train_images": len(images), "train_sets": [str(d) for d in (train_dir, *extra_dirs)],
             "train_seconds": round(time.time() - t0, 1)}

@@ -44,14 +44,15 @@ def random_scenario(base: Scenario, rng: np.random.Generator) -> Scenario:
 
 
 def random_needle_joints(world: SimWorld, rng: np.random.Generator, vein_share: float = 0.0,
-                         junction_share: float = 0.0) -> np.ndarray:
+                         junction_share: float = 0.0, heights_um: tuple[float, float] | None = None) -> np.ndarray:
     """Joints that put the tip somewhere over the field, from high above to pressing.
 
     With probability ``vein_share`` the tip is put where a procedure puts it instead: within
     two radii across and 0.2 mm along the needle's heading from a vein that runs along it (the sites
     :func:`rvc.trials.campaign.simulated_click` picks), where a thin needle over a dark vein
     is hardest to see; of those, a ``junction_share`` near where that vein meets another vessel
-    (:meth:`rvc.sim.eye.Eye.vein_junctions_along`)."""
+    (:meth:`rvc.sim.eye.Eye.vein_junctions_along`).  The tip's height over the tissue is drawn from four bands
+    (pressing up to 60 um in, 0-150 um, 150-600 um, 0.6-1.6 mm up), or uniformly from ``heights_um`` (LO, HI)."""
     q = np.zeros(5)
     q[3:] = np.deg2rad(rng.uniform(-12, 12, 2))
     pose = world.kin.tip_pose(q)  # with the stages at zero
@@ -68,8 +69,11 @@ def random_needle_joints(world: SimWorld, rng: np.random.Generator, vein_share: 
             across = np.array([-heading[1], heading[0]])
             xy = points[k] + rng.uniform(-2, 2) * radii[k] * across + rng.uniform(-0.2e-3, 0.2e-3) * heading
     q[:2] = xy - pose.translation[:2]
-    band = rng.choice(4, p=[0.1, 0.4, 0.3, 0.2])
-    height = [rng.uniform(-60e-6, 0), rng.uniform(0, 150e-6), rng.uniform(150e-6, 600e-6), rng.uniform(600e-6, 1.6e-3)][band]
+    if heights_um is None:
+        band = rng.choice(4, p=[0.1, 0.4, 0.3, 0.2])
+        height = [rng.uniform(-60e-6, 0), rng.uniform(0, 150e-6), rng.uniform(150e-6, 600e-6), rng.uniform(600e-6, 1.6e-3)][band]
+    else:
+        height = 1e-6 * rng.uniform(*heights_um)
     tip = world.kin.tip_pose(q).translation
     q[2] += world.eye.surface_z(tip[:2]) + height - tip[2]
     return q
@@ -84,9 +88,9 @@ def shadow_direction_px(world: SimWorld, point: np.ndarray) -> list[float]:
 
 
 def tip_samples(base: Scenario, n: int, seeds: range, start: int = 0, per_world: int = 30, vein_share: float = 0.0,
-                junction_share: float = 0.0):
+                junction_share: float = 0.0, heights_um: tuple[float, float] | None = None):
     """Yield ``n`` (image RGB uint8, tip (u, v), meta) samples; worlds from ``seeds[start:]``;
-    ``vein_share``, ``junction_share``: see :func:`random_needle_joints`."""
+    ``vein_share``, ``junction_share``, ``heights_um``: see :func:`random_needle_joints`."""
     made, k = 0, start
     while made < n:
         rng = np.random.default_rng(seeds[k])
@@ -95,7 +99,7 @@ def tip_samples(base: Scenario, n: int, seeds: range, start: int = 0, per_world:
         for _ in range(per_world):
             if made >= n:
                 break
-            world.place_needle(random_needle_joints(world, rng, vein_share, junction_share))
+            world.place_needle(random_needle_joints(world, rng, vein_share, junction_share, heights_um))
             t = float(rng.uniform(0, 60))
             scene = world.render_scene(t)
             tip = world.tissue.state.tip
@@ -114,12 +118,13 @@ def tip_samples(base: Scenario, n: int, seeds: range, start: int = 0, per_world:
 
 
 def write_tip_set(base: Scenario, out: Path, n: int, seeds: range, start: int = 0, progress=None,
-                  vein_share: float = 0.0, junction_share: float = 0.0) -> Path:
+                  vein_share: float = 0.0, junction_share: float = 0.0,
+                  heights_um: tuple[float, float] | None = None) -> Path:
     """Render a tip set to ``out``: ``img_NNNNN.png`` and ``labels.jsonl``."""
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "labels.jsonl", "w") as f:
         for i, (image, (u, v), meta) in enumerate(tip_samples(base, n, seeds, start, vein_share=vein_share,
-                                                              junction_share=junction_share)):
+                                                              junction_share=junction_share, heights_um=heights_um)):
             name = f"img_{i:05d}.png"
             cv2.imwrite(str(out / name), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
             f.write(json.dumps({"file": name, "u": u, "v": v, **meta}) + "\n")
