@@ -338,7 +338,7 @@ def _train(args) -> int:
     facts = train_tip(train_dir, Path(args.out), steps=args.steps, batch=args.batch, seed=args.seed, lr=args.lr,
                       init=Path(args.init) if args.init else None, crop=args.crop,
                       log=lambda m: print(m, flush=True), device=args.device,
-                      extra_dirs=tuple(Path(d) for d in args.also))
+                      extra_dirs=tuple(Path(d) / "train" for d in args.also))
     print(json.dumps(facts))
     from rvc.perception.int8 import ranges_path
 
@@ -718,7 +718,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--data", default=None, help="dataset folder, with train/ in it (tip: data/tip, rendered there "
                                                  "first if missing; puncture: data/puncture, from `rvc dataset puncture`)")
     t.add_argument("--also", nargs="+", default=[], metavar="DIR",
-                   help="tip: more tip sets (folders with labels.jsonl, from `rvc dataset tip`) trained on with --data's")
+                   help="tip: more dataset folders like --data's (train/ in each, from `rvc dataset tip --out DIR/train`), "
+                        "trained on together with it")
     t.add_argument("--n", type=COUNT, default=None, help="training images (tip: 1500) or events (puncture: all)")
     t.add_argument("--steps", type=COUNT, default=None, help="tip: 1500, puncture: 3000 head, 700 full")
     t.add_argument("--seed", type=INDEX, default=0)
