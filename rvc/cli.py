@@ -241,6 +241,8 @@ def _dataset(args) -> int:
         return _puncture_dataset(args)
     if args.procedures is not None:
         return _procedure_tip_set(args)
+    if args.phases is not None:
+        raise ValueError("--phases picks the frames of --procedures: give --procedures EYES too")
     n = args.n or 1500
     _tip_set(Path(args.out), args.split, n, args.start or 0, **_site_shares(args))
     heights = "" if args.heights is None else f", tips {args.heights[0]:g}-{args.heights[1]:g} um over the tissue"
@@ -258,13 +260,20 @@ def _procedure_tip_set(args) -> int:
         raise ValueError("--procedures writes training frames only (its eyes are never held out)")
     if args.procedures > 200:  # at least 1: its argparse type
         raise ValueError(f"--procedures must be 1..200 eyes, got {args.procedures}")
+    phases = None
+    if args.phases is not None:
+        from rvc.procedure.navigation import Phase
+
+        phases = frozenset(p.strip() for p in args.phases.split(","))
+        if bad := sorted(phases - {p.value for p in Phase}):
+            raise ValueError(f"--phases: unknown phase {', '.join(bad)} (phases: {', '.join(p.value for p in Phase)})")
     torch.set_num_threads(1)
     start = args.start or 0
 
     def show(k, n, frames, misses):
         print(f"procedure eyes: {k}/{n}, {frames} frames kept ({misses} tracker misses)", flush=True)
 
-    write_procedure_tip_set(load_scenario(), Path(args.out), args.procedures, start=start, progress=show)
+    write_procedure_tip_set(load_scenario(), Path(args.out), args.procedures, start=start, progress=show, phases=phases)
     print(f"procedure tip set (eyes {PROCEDURE_EYES.start + start}.., 6 procedures each) in {args.out}")
     return 0
 
@@ -703,6 +712,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--procedures", type=COUNT, default=None, metavar="EYES",
                    help="tip: frames of the autonomous procedure itself, six back to back on each of EYES eyes "
                    "(every 4th frame and every tracker miss over 4 px; --start offsets the eye numbers)")
+    d.add_argument("--phases", default=None, metavar="P1,P2",
+                   help="tip, with --procedures: keep only frames of these phases (e.g. align,lower,contact: "
+                        "the free-space network's, without the insertion's)")
     d.add_argument("--speeds", type=float, nargs=2, default=(0.05, 0.3), metavar=("LO", "HI"),
                    help="puncture: insertion speeds drawn from this range, mm/s (default 0.05 0.3)")
     d.add_argument("--approach", type=float, nargs=2, default=(0.0, 20.0), metavar=("LO", "HI"),

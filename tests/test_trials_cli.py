@@ -141,9 +141,23 @@ def test_procedure_frames_are_labelled_with_the_true_tip(tmp_path):
     rows = [json.loads(x) for x in (out / "labels.jsonl").read_text().splitlines()]
     assert len(rows) > 20  # every 4th frame of a whole procedure (the oracle tracker never misses)
     assert all(r["tracker_miss_px"] is not None and r["tracker_miss_px"] < 1.0 for r in rows)
-    assert {r["phase"] for r in rows} >= {"align", "lower"}
+    assert {r["phase"] for r in rows} >= {"align", "lower", "insert"}
     image = cv2.imread(str(out / rows[0]["file"]))
     assert image.shape == (480, 640, 3)
+    free = write_procedure_tip_set(load_scenario(None), tmp_path / "f", eyes=1, per_eye=1, every=4, detectors=oracles,
+                                   phases=frozenset({"align", "lower"}))
+    kept = [json.loads(x) for x in (free / "labels.jsonl").read_text().splitlines()]
+    def frames(rs):
+        return [{k: v for k, v in r.items() if k != "file"} for r in rs]
+
+    assert frames(r for r in rows if r["phase"] in ("align", "lower")) == frames(kept)  # the same frames, no others
+
+
+@pytest.mark.parametrize("argv, says", [(["--procedures", "1", "--phases", "lower,inserting"], "unknown phase inserting"),
+                                        (["--phases", "lower"], "give --procedures EYES too")])
+def test_procedure_phases_are_checked_before_anything_runs(argv, says, tmp_path, capsys):
+    assert main(["dataset", "tip", *argv, "--out", str(tmp_path / "d")]) == 2
+    assert says in capsys.readouterr().err and not (tmp_path / "d").exists()
 
 
 def test_the_puncture_network_advises_unless_the_campaign_asks_it_to_stop_insertions():

@@ -25,16 +25,19 @@ PROCEDURE_EYES = range(20_000, 30_000)  # campaigns use eyes 0-7 (+ spares 100x)
 
 
 def write_procedure_tip_set(scenario: Scenario, out: Path, eyes: int, per_eye: int = 6, start: int = 0,
-                            every: int = 4, miss_px: float = 4.0, progress=None, detectors=real_detectors) -> Path:
+                            every: int = 4, miss_px: float = 4.0, progress=None, detectors=real_detectors,
+                            phases: frozenset[str] | None = None) -> Path:
     """Run ``per_eye`` procedures on each of ``eyes`` eyes from ``PROCEDURE_EYES[start]`` (the first half
-    of each eye's without MPC, as in the paper) and write the kept frames to ``out``."""
+    of each eye's without MPC, as in the paper) and write the kept frames to ``out``; with ``phases``, only
+    frames of those navigation phases (the free-space network is trained without the insertion's frames:
+    the tip-retreat puncture cue needs a tracker that loses the tip in the blood, models/tip_net.md)."""
     out.mkdir(parents=True, exist_ok=True)
     kept = [0, 0]  # frames, of which tracker misses
 
     with open(out / "labels.jsonl", "w") as f:
         def keep(world, lp) -> None:
             frame, rec = lp.last_frame, lp.records[-1] if lp.records else None
-            if frame is None or rec is None or rec["t"] != frame.t:
+            if frame is None or rec is None or rec["t"] != frame.t or (phases is not None and rec["phase"] not in phases):
                 return
             truth = world.truth_at(frame.t)
             u, v = truth.tip_px
