@@ -100,7 +100,7 @@ def test_a_site_share_outside_0_1_is_refused_before_anything_is_rendered(argv, t
                                   ["dataset", "tip", "--heights", "0", "2000"]])
 def test_a_height_range_outside_the_bands_is_refused_before_anything_is_rendered(argv, tmp_path, capsys):
     assert main([*argv, "--out", str(tmp_path / "d")]) == 2
-    assert f"--heights must be LO < HI within -60..1600 um" in capsys.readouterr().err
+    assert "--heights must be LO < HI within -60..1600 um" in capsys.readouterr().err
     assert not (tmp_path / "d").exists()
 
 
