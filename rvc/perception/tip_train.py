@@ -65,9 +65,9 @@ def train_tip(train_dir: Path, out: Path, steps: int, batch: int = 16, lr: float
               log=print, init: Path | None = None, crop: int = CROP, bf16: bool | None = None,
               device: str | torch.device | None = None, extra_dirs: tuple[Path, ...] = ()) -> dict:
     """Train from scratch (or continue from the weights ``init``) on ``crop`` px crops of the tip sets
-    ``train_dir`` and ``extra_dirs`` together; save to ``out``; return training facts.  ``bf16`` (None: where the device has it natively) runs the
-    forward pass under bfloat16 autocast, about 1.7 x faster per step on AMX; the loss and the
-    weights stay float32.  ``device``: :func:`rvc.perception.device.resolve_device` (the
+    ``train_dir`` and ``extra_dirs`` together; save to ``out``; return training facts.  ``bf16`` (None:
+    where the device has it natively) runs the forward pass under bfloat16 autocast, about 1.7 x faster
+    per step on AMX; the loss and the weights stay float32.  ``device``: :func:`rvc.perception.device.resolve_device` (the
     augmentation stays on the CPU, the network steps on the device)."""
     device = resolve_device(device)
     if bf16 is None:
