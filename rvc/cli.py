@@ -686,6 +686,13 @@ def _add_precision(parser: argparse.ArgumentParser) -> None:
                    help="the tip networks in float (bfloat16 where the CPU has it, float32 on a GPU)")
 
 
+def _add_heights(parser: argparse.ArgumentParser) -> None:
+    """``--heights LO HI`` of ``rvc dataset tip`` and ``rvc eval tip`` (checked by :func:`_site_shares`)."""
+    parser.add_argument("--heights", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                        help="tip: the tip's height over the tissue drawn uniformly from this range, um (negative: "
+                             "pressing in; default: the four bands pressing, 0-150, 150-600, 600-1600 um)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rvc", description="Autonomous retinal vein cannulation (simulated SHER bench)")
     sub = p.add_subparsers(dest="command", required=True)
@@ -706,9 +713,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "procedure puts it, near a vein running along the needle (the rest anywhere in the field)")
     d.add_argument("--junction-share", type=float, default=0.0, help="tip: share of those vein sites within 0.15 mm "
                    "of where the vein meets another vessel")
-    d.add_argument("--heights", type=float, nargs=2, default=None, metavar=("LO", "HI"),
-                   help="tip: the tip's height over the tissue drawn uniformly from this range, um (negative: "
-                        "pressing in; default: the four bands pressing, 0-150, 150-600, 600-1600 um)")
+    _add_heights(d)
     d.add_argument("--procedures", type=COUNT, default=None, metavar="EYES",
                    help="tip: frames of the autonomous procedure itself, six back to back on each of EYES eyes "
                    "(every 4th frame and every tracker miss over 4 px; --start offsets the eye numbers)")
@@ -759,9 +764,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--vein-share", type=float, default=0.0, help="tip: share of images with the tip near a vein "
                    "running along the needle, as in a procedure (see rvc dataset tip)")
     e.add_argument("--junction-share", type=float, default=0.0, help="tip: share of those near a vessel junction")
-    e.add_argument("--heights", type=float, nargs=2, default=None, metavar=("LO", "HI"),
-                   help="tip: the tip's height over the tissue drawn uniformly from this range, um (negative: "
-                        "pressing in; default: the four bands pressing, 0-150, 150-600, 600-1600 um)")
+    _add_heights(e)
     e.add_argument("--set", default=None, help="puncture: score on this rendered held-out set (rvc dataset puncture --split heldout) instead of rendering fresh sequences")
     e.add_argument("--lower-speed", type=float, default=None, metavar="MM_S",
                    help="contact: lower at this speed (mm/s; default 0.2, as the shipped card's data)")
