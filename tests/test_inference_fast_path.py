@@ -65,7 +65,7 @@ def test_bf16_tip_net_finds_the_same_tip():
 
 
 def test_int8_tip_net_follows_the_float_map_and_its_ranges_round_trip(tmp_path):
-    from rvc.perception.int8 import calibrate, int8_supported, quantized, save_ranges
+    from rvc.perception.int8 import calibrate, converted, int8_supported, quantized, save_ranges
 
     if not int8_supported():
         pytest.skip("this PyTorch build has no x86 quantised kernels")
@@ -74,11 +74,17 @@ def test_int8_tip_net_follows_the_float_map_and_its_ranges_round_trip(tmp_path):
     calib = [torch.rand(1, 3, 128, 128) for _ in range(4)]
     path = tmp_path / "tip.int8.pt"
     save_ranges(calibrate(net, calib), path)
-    q = quantized(net, path)
+    crop = torch.zeros(1, 3, 128, 128).contiguous(memory_format=torch.channels_last)
+    q = quantized(net, path, crop)
     x = torch.rand(2, 3, 128, 128)
     with torch.inference_mode():
         ref, out = net(x).flatten(), q(x.contiguous(memory_format=torch.channels_last)).flatten()
-        again = quantized(net, path)(x).flatten()
+        again = quantized(net, path, crop)(x).flatten()
+        # the frozen TorchScript graph computes what the FX graph does, bit for bit, at any input shape
+        graph = converted(net, path)
+        for shape in ((128, 128), (160, 224)):
+            y = torch.rand(1, 3, *shape).contiguous(memory_format=torch.channels_last)
+            assert torch.equal(q(y), graph(y)), shape
     assert torch.equal(out, again)  # the ranges file alone fixes the int8 network
     assert torch.corrcoef(torch.stack([ref, out]))[0, 1] > 0.95
     from rvc.perception.weights import WeightsError
@@ -86,7 +92,7 @@ def test_int8_tip_net_follows_the_float_map_and_its_ranges_round_trip(tmp_path):
     retrained = _with_trained_norms(TipNet())
     retrained.head.bias.data += 0.1
     with pytest.raises(WeightsError, match="calibrated for other weights"):
-        quantized(retrained, path)
+        quantized(retrained, path, crop)
 
 
 def test_int8_ranges_that_do_not_fit_or_are_damaged_are_clear_errors(tmp_path):
@@ -99,13 +105,13 @@ def test_int8_ranges_that_do_not_fit_or_are_damaged_are_clear_errors(tmp_path):
     wrong = tmp_path / "wrong.int8.pt"
     save_ranges({"activation_post_process_0.min_val": torch.zeros(())}, wrong)
     with pytest.raises(WeightsError, match="does not fit TipNet"):
-        quantized(net, wrong)
+        quantized(net, wrong, torch.zeros(1, 3, 64, 64))
     bad = tmp_path / "bad.int8.pt"
     bad.write_bytes(b"not a ranges file")
     with pytest.raises(WeightsError, match="corrupt"):
-        quantized(net, bad)
+        quantized(net, bad, torch.zeros(1, 3, 64, 64))
     with pytest.raises(WeightsError, match="not found"):
-        quantized(net, tmp_path / "missing.int8.pt")
+        quantized(net, tmp_path / "missing.int8.pt", torch.zeros(1, 3, 64, 64))
 
 
 def test_tip_detector_is_int8_where_it_can_run_and_int8_needs_its_ranges(tmp_path):

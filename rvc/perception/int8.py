@@ -87,8 +87,20 @@ def save_ranges(ranges: dict[str, torch.Tensor], path: Path) -> None:
     save_tensors(ranges, path)
 
 
-def quantized(net: nn.Module, ranges_file: Path) -> nn.Module:
-    """``net`` quantised to int8 with the activation ranges in ``ranges_file``."""
+def quantized(net: nn.Module, ranges_file: Path, example: torch.Tensor) -> nn.Module:
+    """``net`` quantised to int8 with the activation ranges in ``ranges_file`` (:func:`converted`), traced
+    on ``example`` (an input of the shape it will run most) and frozen by TorchScript: the same kernels in
+    the same order, bit for bit, without the Python of the FX graph between them (session 41, one thread,
+    interleaved: a 128 px crop in 0.79 of the FX graph's time, outputs equal on crops and whole frames)."""
+    graph = converted(net, ranges_file)
+    with warnings.catch_warnings(), torch.inference_mode():
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        warnings.simplefilter("ignore", FutureWarning)  # TorchScript is marked deprecated but ships and runs
+        return torch.jit.freeze(torch.jit.trace(graph.eval(), example, check_trace=False))
+
+
+def converted(net: nn.Module, ranges_file: Path) -> torch.fx.GraphModule:
+    """``net`` converted to int8 by the FX workflow with the activation ranges in ``ranges_file``."""
     prepared = _prepared(net)
     want = {k for k in prepared.state_dict() if OBSERVER in k}
     if not Path(ranges_file).is_file():
@@ -103,12 +115,12 @@ def quantized(net: nn.Module, ranges_file: Path) -> nn.Module:
                            f"{type(net).__name__} ones (retrained?): rerun `rvc quantize`")
     prepared.load_state_dict(ranges, strict=False)
     with _fx_quantization() as (_, _, convert_fx):
-        converted = convert_fx(prepared)
-    for node in converted.graph.nodes:
+        graph = convert_fx(prepared)
+    for node in graph.graph.nodes:
         if node.op == "call_function" and node.target is F.interpolate:
             node.target = _interpolate_through_float
-    converted.recompile()
-    return converted
+    graph.recompile()
+    return graph
 
 
 def _interpolate_through_float(x: torch.Tensor, *args, **kwargs) -> torch.Tensor:

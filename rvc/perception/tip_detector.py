@@ -80,12 +80,11 @@ class TipDetector:
         net = load_weights(TipNet(), weights)
         if not int8:
             return for_inference(net, bf16, self.device)
-        net = quantized(net, ranges_path(weights))
-        # the x86 engine keeps the convolution path of the first input shape it runs: first run on a whole
-        # frame (an acquisition), the network then tracked each crop in 10 ms instead of 4 (session 28)
-        with torch.inference_mode():
-            net(torch.zeros(1, 3, self.roi_px, self.roi_px).contiguous(memory_format=torch.channels_last))
-        return net
+        # traced on a crop, which also runs first: the x86 engine keeps the convolution path of the first
+        # input shape it runs: first run on a whole frame (an acquisition), the network then tracked each crop
+        # in 10 ms instead of 4 (session 28)
+        return quantized(net, ranges_path(weights),
+                         torch.zeros(1, 3, self.roi_px, self.roi_px).contiguous(memory_format=torch.channels_last))
 
     def reset(self) -> None:
         self.last = None
