@@ -53,11 +53,11 @@ class TrajectoryTracker:
     def twist_to_joint_velocities(self, q, V) -> np.ndarray:
         """qdot minimising ||W (J_r(q) qdot - V)||, scaled down uniformly to the SHER velocity limits."""
         V = np.asarray(V, dtype=float)
-        if V.shape != (6,) or not np.all(np.isfinite(V)):
+        if V.shape != (6,) or not np.isfinite(V).all():
             raise ValueError(f"V must be a finite body twist of shape (6,), got {V!r}")
         J = self.kin.body_jacobian(q)
         qd = np.linalg.lstsq(self.row_weights[:, None] * J, self.row_weights * V, rcond=None)[0]
-        return qd * min(1.0, float(np.min(self.kin.velocity_limit / np.maximum(np.abs(qd), 1e-300))))
+        return qd * min(1.0, float((self.kin.velocity_limit / np.maximum(np.abs(qd), 1e-300)).min()))
 
     def closest(self, g: pin.SE3, traj: Trajectory) -> float:
         """Fractional index of the trajectory pose closest to ``g`` (position plus weighted angle)."""
@@ -77,7 +77,8 @@ class TrajectoryTracker:
         q = as_joint_vector(q)
         g = self.kin.tip_pose(q)
         n = len(traj.t) - 1
-        axis_err = np.linalg.norm(np.cross(g.rotation[:, 2], traj.R[-1][:, 2]))
+        (a0, a1, a2), (b0, b1, b2) = g.rotation[:, 2], traj.R[-1][:, 2]
+        axis_err = np.linalg.norm(np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0]))  # |a x b|
         if np.linalg.norm(g.translation - traj.p[-1]) < self.goal_tolerance_m and axis_err < self.goal_tolerance_rad:
             return np.zeros(5), n
         sigma = min(self.closest(g, traj) + self.lookahead / traj.t[1], float(n))

@@ -84,11 +84,11 @@ class SafetyMonitor:
         """The command ``qd`` made at encoder time ``t`` from joints ``q``: clipped, or vetoed with the reason."""
         lim = self.limits
         qd = np.asarray(qd, float)
-        if not np.all(np.isfinite(qd)):
+        if not np.isfinite(qd).all():
             return self._veto(f"safety: non-finite joint velocity command {qd.tolist()}")
         if (why := self._encoder_fault(t, np.asarray(q, float))) is not None:
             return self._veto(why)
-        if not np.any(qd):
+        if not qd.any():
             return self._pass(t, qd)
         pose = self.kin.tip_pose(q)
         p, axis = pose.translation, pose.rotation[:, 2]
@@ -96,7 +96,7 @@ class SafetyMonitor:
             return self._veto(why)
         if rcm_m is not None and (err := rcm_distance_m(p, axis, rcm_m)) > lim.rcm_error_m:
             return self._veto(f"RCM error {err * 1e6:.0f} um over its {lim.rcm_error_m * 1e6:.0f} um limit")
-        if plan is not None and (dev := float(np.min(np.linalg.norm(plan.p - p, axis=1)))) > lim.tracking_error_m:
+        if plan is not None and (dev := float(np.linalg.norm(plan.p - p, axis=1).min())) > lim.tracking_error_m:
             return self._veto(f"tracking error: tip {dev * 1e6:.0f} um from the planned path "
                               f"(limit {lim.tracking_error_m * 1e6:.0f} um)")
         if contact_xyz is not None and (ins := float((p - contact_xyz) @ axis)) > lim.insertion_cap_m:
@@ -111,7 +111,7 @@ class SafetyMonitor:
             j = int(leaving[0])
             return self._veto(f"joint {self.kin.joint_names[j]} would leave its travel ({q[j]:.4g} moving {qd[j]:+.3g}/s)")
         out = self._clip(t, q, qd)
-        return self._pass(t, out, bool(np.any(np.abs(out - qd) > 1e-9 * np.abs(qd))))
+        return self._pass(t, out, bool((np.abs(out - qd) > 1e-9 * np.abs(qd)).any()))
 
     def watch(self, t: float, q: np.ndarray, last_frame_t: float | None) -> str | None:
         """The checks that still matter while the robot holds still during a procedure (the hold for
@@ -150,7 +150,7 @@ class SafetyMonitor:
     def _clip(self, t: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
         lim = self.limits
         vmax = self.kin.velocity_limit * lim.velocity_fraction
-        scale = min(1.0, float(np.min(vmax / np.maximum(np.abs(qd), 1e-12))))
+        scale = min(1.0, float((vmax / np.maximum(np.abs(qd), 1e-12)).min()))
         tip_speed = float(np.linalg.norm((self.kin.spatial_jacobian(q) @ qd)[:3]))
         if tip_speed * scale > lim.tip_speed_m_s:
             scale = lim.tip_speed_m_s / tip_speed
@@ -158,7 +158,7 @@ class SafetyMonitor:
         if self._t_prev is not None:
             dv = out - self._qd_prev
             room = vmax * lim.accel_per_s * max(t - self._t_prev, 1e-4)
-            k = min(1.0, float(np.min(room / np.maximum(np.abs(dv), 1e-12))))
+            k = min(1.0, float((room / np.maximum(np.abs(dv), 1e-12)).min()))
             out = self._qd_prev + k * dv
         return out
 

@@ -27,7 +27,7 @@ def as_joint_vector(value, name: str = "q") -> np.ndarray:
     arr = np.array(value, dtype=float)
     if arr.shape != (N_JOINTS,):
         raise ValueError(f"{name} must have shape ({N_JOINTS},), got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise ValueError(f"{name} must be finite, got {arr.tolist()}")
     return arr
 

@@ -156,7 +156,7 @@ class SimSher:
         if not math.isfinite(dt) or dt < 0:
             raise ValueError(f"dt must be finite and >= 0, got {dt!r}")
         self._elapsed += dt
-        if self._clock.now() - self._last_command_t > WATCHDOG_S and (np.any(self._v) or self._pending):
+        if self._clock.now() - self._last_command_t > WATCHDOG_S and (self._v.any() or self._pending):
             self._pending.clear()
             self._v = np.zeros(5)
         target = math.floor(self._elapsed / self._h + _TICK_EPS)
@@ -200,8 +200,8 @@ class SimSher:
         e_min = np.minimum(e0, 0.0) + np.minimum(b, 0.0) / (math.e * self._omega)
         r1 = self._r + v * T
         return bool(
-            np.all(np.minimum(self._r, r1) - e_max >= self._lower)
-            and np.all(np.maximum(self._r, r1) - e_min <= self._upper)
+            (np.minimum(self._r, r1) - e_max >= self._lower).all()
+            and (np.maximum(self._r, r1) - e_min <= self._upper).all()
         )
 
     def _advance(self, v: np.ndarray, T: float) -> None:
