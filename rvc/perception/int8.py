@@ -26,7 +26,8 @@ from rvc.perception.weights import WeightsError, load_tensors, save_tensors
 
 ENGINE = "x86"
 OBSERVER = "activation_post_process"
-CHECKSUM = "weights_checksum"  # of the float weights calibrated: ranges are not reused for retrained weights
+CHECKSUM = "weights_checksum"
+PROFILED_RUNS = 3  # runs on the example that fix the shape TorchScript optimises the frozen network for  # of the float weights calibrated: ranges are not reused for retrained weights
 
 
 @contextmanager
@@ -96,7 +97,12 @@ def quantized(net: nn.Module, ranges_file: Path, example: torch.Tensor) -> nn.Mo
     with warnings.catch_warnings(), torch.inference_mode():
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
         warnings.simplefilter("ignore", FutureWarning)  # TorchScript is marked deprecated but ships and runs
-        return torch.jit.freeze(torch.jit.trace(graph.eval(), example, check_trace=False))
+        frozen = torch.jit.freeze(torch.jit.trace(graph.eval(), example, check_trace=False))
+        # TorchScript optimises the graph for the shape of its first runs and takes a slower path for any
+        # other: a whole frame first, the crops then ran in 12 ms instead of 4.4 (session 41)
+        for _ in range(PROFILED_RUNS):
+            frozen(example)
+    return frozen
 
 
 def converted(net: nn.Module, ranges_file: Path) -> torch.fx.GraphModule:

@@ -80,9 +80,9 @@ class TipDetector:
         net = load_weights(TipNet(), weights)
         if not int8:
             return for_inference(net, bf16, self.device)
-        # traced on a crop, which also runs first: the x86 engine keeps the convolution path of the first
-        # input shape it runs: first run on a whole frame (an acquisition), the network then tracked each crop
-        # in 10 ms instead of 4 (session 28)
+        # traced on a crop, which also runs first: the x86 engine keeps the convolution path of the first input
+        # shape it runs (first run on a whole frame, the FX network then tracked each crop in 10 ms instead of 4,
+        # session 28), and TorchScript optimises for it (rvc.perception.int8.quantized)
         return quantized(net, ranges_path(weights),
                          torch.zeros(1, 3, self.roi_px, self.roi_px).contiguous(memory_format=torch.channels_last))
 
