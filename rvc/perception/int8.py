@@ -26,8 +26,8 @@ from rvc.perception.weights import WeightsError, load_tensors, save_tensors
 
 ENGINE = "x86"
 OBSERVER = "activation_post_process"
-CHECKSUM = "weights_checksum"
-PROFILED_RUNS = 3  # runs on the example that fix the shape TorchScript optimises the frozen network for  # of the float weights calibrated: ranges are not reused for retrained weights
+CHECKSUM = "weights_checksum"  # of the float weights calibrated: ranges are not reused for retrained weights
+PROFILED_RUNS = 3  # runs on the example that fix the shape TorchScript optimises the frozen network for
 
 
 @contextmanager
