@@ -121,13 +121,14 @@ def _bench_campaign(scenario, eyes: int, per_eye: int, jobs: int, device: str) -
     """The campaign's real-time factor with perception included (issue 6): ``rvc trials`` with the shipped
     networks, the first half without MPC, ``jobs`` eyes at a time, into a folder thrown away after."""
     from rvc.trials.campaign import run_campaign
+    from rvc.trials.report import wall_use_text
 
     with tempfile.TemporaryDirectory(prefix="rvc-bench-") as tmp:
         s = run_campaign(scenario, eyes, per_eye, "paper", jobs, Path(tmp), device=device)
     out = {"eyes": eyes, "per_eye": per_eye, "jobs": jobs, "n_trials": s["n_trials"], "n_success": s["n_success"],
-           "realtime_factor": s["realtime_factor"], "wall_s": s["wall_s"]}
+           "realtime_factor": s["realtime_factor"], "wall_s": s["wall_s"], "wall_use_s": s["wall_use_s"]}
     print(f"campaign: {eyes} eyes x {per_eye} trials, {jobs} at a time: {out['realtime_factor']:.2f} x real time with "
-          f"perception ({out['wall_s']:.0f} s wall; {out['n_success']} / {out['n_trials']} succeeded)")
+          f"perception ({out['wall_s']:.0f} s wall, {wall_use_text(s)}; {out['n_success']} / {out['n_trials']} succeeded)")
     return out
 
 
@@ -580,6 +581,7 @@ def _compare(args) -> int:
 
 def _trials(args) -> int:
     from rvc.trials.campaign import run_campaign
+    from rvc.trials.report import wall_use_text
 
     if args.per_eye is None:
         args.per_eye = {"autonomous": 6, "assisted": 8, "freehand": 2}[args.mode]
@@ -594,7 +596,7 @@ def _trials(args) -> int:
           f"xy error um {fmt(s['xy_error_um'])} (paper 9 / 16); RCM error um {fmt(s['rcm_error_um'])} (paper max 22); "
           f"duration MPC s {fmt(s['duration_mpc_s'])} (paper mean 35); contact overshoot um "
           f"{fmt(s['contact_overshoot_um'])} (paper 39 / 82); puncture Dz um {fmt(s['puncture_overshoot_dz_um'])} "
-          f"(paper 11 / 26); {s['realtime_factor']:.2f}x real time; written to {args.out}")
+          f"(paper 11 / 26); {s['realtime_factor']:.2f}x real time ({wall_use_text(s)}); written to {args.out}")
     for cause, n in s["failures"].items():
         print(f"  {n:3d}  {cause}")
     return 0

@@ -53,6 +53,21 @@ def test_summary_has_the_design_keys_and_counts_from_truth():
     assert s["puncture_overshoot_dz_um"]["max"] == 8.0 and s["xy_error_um"]["n"] == 1
     assert s["realtime_factor"] == pytest.approx(5.0)
     assert s["failures"] == {"aborted: needle tip lost for more than 0.5 s": 1}
+    assert s["wall_use_s"] is None
+
+
+def test_the_summary_says_where_the_workers_wall_went():
+    from rvc.trials.report import wall_use_text
+
+    trials = [dict(success=True, double_puncture=False, outcome="hold", damage=[], xy_error_um=5.0, rcm_error_max_um=2.0,
+                   duration_s=9.0, mpc=True, contact_overshoot_um=30.0, puncture_overshoot_um=[0.0, 0.0, 1.0],
+                   sim_s=12.0, wall_s=w, message="holding for injection", in_lumen=True) for w in (10.0, 20.0)]
+    # two eyes of 15 and 25 s on two workers for 30 s: 30 s in the trials, 10 around them, 20 outside the eyes
+    s = summarize(trials, wall_s=30.0, eye_wall_s=[15.0, 25.0], workers=2)
+    assert s["wall_use_s"] == {"workers": 2, "trials": 30.0, "eyes_outside_trials": 10.0, "outside_eyes": 20.0}
+    assert s["realtime_factor"] == pytest.approx(24.0 / 30.0)
+    assert wall_use_text(s) == ("of 2 x 30 s of workers, 30 s in the trials, 10 s in the eyes around them, "
+                                "20 s starting or waiting for the last eye")
 
 
 def test_failures_are_counted_by_cause_from_the_truth():

@@ -386,12 +386,17 @@ def _retried(trial: dict) -> bool:
     return any(e == "retry" for _, e, _ in trial.get("events", ()))
 
 
-def summarize(trials: list[dict], wall_s: float) -> dict:
-    """The DESIGN.md ``summary.json`` keys (um, s), all from ground truth, and the failures by cause."""
+def summarize(trials: list[dict], wall_s: float, eye_wall_s: list[float] | None = None, workers: int = 1) -> dict:
+    """The DESIGN.md ``summary.json`` keys (um, s), all from ground truth, and the failures by cause.
+    ``eye_wall_s``: each eye's wall seconds in its worker, of ``workers`` running at once, for ``wall_use_s``:
+    the workers' seconds in the trials (what the real-time factor counts), in each eye outside its trials (its
+    world, the detectors, the operator's clicks and jogs between sites) and outside the eyes (starting, waiting
+    for the last eye)."""
     dz = [None if t["puncture_overshoot_um"] is None else abs(t["puncture_overshoot_um"][2]) for t in trials]
     mpc = [t for t in trials if t["mpc"]]
     no_mpc = [t for t in trials if not t["mpc"]]
     sim_s = sum(t["sim_s"] for t in trials)
+    trials_wall = sum(t.get("wall_s", 0.0) for t in trials)
     return {
         "n_trials": len(trials),
         "n_success": sum(t["success"] for t in trials),
@@ -416,6 +421,9 @@ def summarize(trials: list[dict], wall_s: float) -> dict:
         "protocol": trials[0].get("protocol", "paper") if trials else "paper",
         "realtime_factor": sim_s / wall_s if wall_s > 0 else None,
         "wall_s": wall_s,
+        "wall_use_s": None if eye_wall_s is None else {
+            "workers": workers, "trials": trials_wall, "eyes_outside_trials": sum(eye_wall_s) - trials_wall,
+            "outside_eyes": workers * wall_s - sum(eye_wall_s)},
     }
 
 
@@ -436,9 +444,11 @@ def _eye_job(args):
     from rvc.perception.device import limit_threads
 
     limit_threads(threads)
-    return run_eye(scenario, eye, per_eye, mpc_from,
-                   functools.partial(real_detectors, int8=int8, network_stops=network_stops, device=device),
-                   progress=_print_trial, mode=mode, video_dir=video_dir, protocol=protocol)
+    t0 = time.perf_counter()
+    trials = run_eye(scenario, eye, per_eye, mpc_from,
+                     functools.partial(real_detectors, int8=int8, network_stops=network_stops, device=device),
+                     progress=_print_trial, mode=mode, video_dir=video_dir, protocol=protocol)
+    return trials, time.perf_counter() - t0
 
 
 def _print_trial(r: dict) -> None:
@@ -472,8 +482,9 @@ def run_campaign(scenario: Scenario, eyes: int, per_eye: int, mpc: str, jobs: in
             per = pool.map(_eye_job, jobs_args)
     else:
         per = [_eye_job(a) for a in jobs_args]
-    trials = sorted((t for eye in per for t in eye), key=lambda t: t["trial"])
-    summary = summarize(trials, time.perf_counter() - wall0)
+    trials = sorted((t for eye, _ in per for t in eye), key=lambda t: t["trial"])
+    summary = summarize(trials, time.perf_counter() - wall0, eye_wall_s=[busy for _, busy in per],
+                        workers=min(max(jobs, 1), eyes))
     write_campaign(trials, summary, out)
     write_report(out)
     return summary

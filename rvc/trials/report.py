@@ -80,6 +80,16 @@ def fmt_stats(d: dict | None) -> str:
     return "-" if not d else f"mean {d['mean']:.1f}, max {d['max']:.1f} (n {d['n']})"
 
 
+def wall_use_text(summary: dict) -> str:
+    """Where the workers' wall seconds went (:func:`summarize`'s ``wall_use_s``), in words; "" without it."""
+    use = summary.get("wall_use_s")
+    if not use:
+        return ""
+    return (f"of {use['workers']} x {summary['wall_s']:.0f} s of workers, {use['trials']:.0f} s in the trials, "
+            f"{use['eyes_outside_trials']:.0f} s in the eyes around them, {use['outside_eyes']:.0f} s starting or "
+            "waiting for the last eye")
+
+
 def write_report(folder: Path) -> Path:
     """Render the figures and ``report.md`` into ``folder``; returns the report's path."""
     import matplotlib
@@ -165,6 +175,7 @@ def write_report(folder: Path) -> Path:
              f"puncture, placement within 30 um); {summary['aborted']} ended otherwise; "
              f"{_count(summary['double_punctures'], 'double puncture')}; {summary.get('damage', 0)} with damage. "
              f"Simulated {summary['realtime_factor']:.2f} x real time"
+             f"{' (' + wall_use_text(summary) + ')' if summary.get('wall_use_s') else ''}"
              f"{', the tip networks in ' + summary['tip_precision'] if summary.get('tip_precision') else ''}. "
              "Every figure is from the simulator's ground truth.",
              "", "| metric | ours | paper |", "| --- | --- | --- |"]
