@@ -77,8 +77,7 @@ class TrajectoryTracker:
         q = as_joint_vector(q)
         g = self.kin.tip_pose(q)
         n = len(traj.t) - 1
-        (a0, a1, a2), (b0, b1, b2) = g.rotation[:, 2], traj.R[-1][:, 2]
-        axis_err = np.linalg.norm(np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0]))  # |a x b|
+        axis_err = np.linalg.norm(np.cross(g.rotation[:, 2], traj.R[-1][:, 2]))
         if np.linalg.norm(g.translation - traj.p[-1]) < self.goal_tolerance_m and axis_err < self.goal_tolerance_rad:
             return np.zeros(5), n
         sigma = min(self.closest(g, traj) + self.lookahead / traj.t[1], float(n))
