@@ -49,6 +49,34 @@ pytestmark = [pytest.mark.slow, pytest.mark.skipif(not Path(CHROMIUM).exists() a
                                                     reason="Debian chromium missing: apt-get install -y chromium")]
 
 
+def _cpu_s() -> tuple[float, float]:
+    """CPU seconds so far of this process (the console) and of the Chromium processes under it, from
+    ``/proc`` (Linux; NaN elsewhere): the browser's share of the 2 cores explains the feed's rate."""
+    tick = os.sysconf("SC_CLK_TCK")
+    try:
+        procs = {}
+        for stat in Path("/proc").glob("[0-9]*/stat"):
+            try:
+                text = stat.read_text()
+            except OSError:  # exited meanwhile
+                continue
+            fields = text[text.rindex(")") + 2:].split()
+            procs[int(stat.parent.name)] = (text[text.index("(") + 1:text.rindex(")")], int(fields[1]),
+                                            (int(fields[11]) + int(fields[12])) / tick)
+    except OSError:
+        return float("nan"), float("nan")
+
+    def under_us(pid: int) -> bool:
+        while pid > 1 and pid in procs:
+            if pid == os.getpid():
+                return True
+            pid = procs[pid][1]
+        return False
+
+    browser = sum(cpu for pid, (comm, _, cpu) in procs.items() if comm.startswith("chrom") and under_us(pid))
+    return time.process_time(), browser
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -174,6 +202,7 @@ def test_three_clicks_to_hold_in_chromium(console, browser):
     _start(page, ctrl)
     n0, t0 = len(feed_times), time.perf_counter()
     sim0 = ctrl.snapshot().sim_t
+    cpu0 = _cpu_s()
     page.wait_for_timeout(3000)
     page.screenshot(path=str(SHOTS / "2_running.png"), timeout=120_000)
     raf_fps = page.evaluate(RAF_FPS)
@@ -183,6 +212,7 @@ def test_three_clicks_to_hold_in_chromium(console, browser):
                   HOLD_TIMEOUT_S, "the hold", step_ms=500)
     wall = time.perf_counter() - t0
     fps = (len(feed_times) - n0) / wall
+    cores = [(b - a) / wall for a, b in zip(cpu0, _cpu_s())]
     snap = ctrl.snapshot()
     page.screenshot(path=str(SHOTS / "3_hold.png"), timeout=120_000)
     rcm_readout = _text(page, "#rvc-rcm-max")
@@ -193,7 +223,8 @@ def test_three_clicks_to_hold_in_chromium(console, browser):
           f"(sim {rtf:.2f}x real time, camera {1 / ctrl.world.frame_period:.0f} Hz); "
           f"click to goal readout {click_page_ms:.0f} ms in the page (the test's view, with its round trips to the "
           f"browser: {click_ms:.0f} ms; browser to server {click_in_ms:.0f} ms, server {console.click_ms:.0f} ms); "
-          f"procedure {snap.sim_t - sim0:.1f} s sim in {wall:.0f} s wall; RCM max {snap.rcm_max_um or float('nan'):.1f} um")
+          f"procedure {snap.sim_t - sim0:.1f} s sim in {wall:.0f} s wall; RCM max {snap.rcm_max_um or float('nan'):.1f} um; "
+          f"cores: this process (console and test) {cores[0]:.2f}, Chromium {cores[1]:.2f} of {os.cpu_count()}")
     assert state == "hold", f"the procedure ended in {state}: {snap.message}"
     assert ctrl.world.truth().phase == "lumen"
     assert float(rcm_readout) < RCM_LIMIT_UM
