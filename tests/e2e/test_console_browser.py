@@ -28,7 +28,14 @@ FLAGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--use-angle=swiftsh
          "--disable-dev-shm-usage", "--disable-background-networking", "--disable-component-update", "--disable-sync",
          "--no-first-run"]
 HOLD_TIMEOUT_S = float(os.environ.get("RVC_E2E_TIMEOUT_S", "900"))  # the sim may run well below real time here
-FEED_MSG_BYTES = 20_000  # websocket messages this large are feed JPEGs
+FEED_JPEG_BYTES = 20_000  # websocket messages and images this large are feed frames
+# The feed frames the page itself takes in: viser's client turns each image it applies into an
+# object URL to load, and applies only the newest of those that arrived within one animation
+# frame (session 42: 9-11 of the 18-22 a second that reached the browser's websocket).
+FEED_COUNTER = f"""(() => {{ window.rvcFeedFrames = 0; const make = URL.createObjectURL;
+  URL.createObjectURL = function (obj) {{
+    if (obj instanceof Blob && obj.type === 'image/jpeg' && obj.size > {FEED_JPEG_BYTES}) window.rvcFeedFrames++;
+    return make.call(URL, obj); }}; }})()"""
 SHOTS = Path("out/console_e2e")
 RAF_FPS = """() => new Promise(done => { let n = 0; const t0 = performance.now(); const f = () => { n++;
   if (performance.now() - t0 < 2000) requestAnimationFrame(f); else done(n * 1000 / (performance.now() - t0)); };
@@ -129,12 +136,14 @@ def browser():
 
 
 def _open(browser, console, feed_times: list | None = None):
-    """A new tab on the console, once its readouts and feed are live; and its viser client."""
+    """A new tab on the console, once its readouts and feed are live; and its viser client.
+    ``feed_times``: filled with the arrival time of each feed frame at the browser's websocket."""
     known = set(console.server.get_clients())
     page = browser.new_page(viewport={"width": 1280, "height": 800})
+    page.add_init_script(FEED_COUNTER)
     if feed_times is not None:
         page.on("websocket", lambda ws: ws.on("framereceived", lambda payload: feed_times.append(time.perf_counter())
-                                               if len(payload) > FEED_MSG_BYTES else None))
+                                               if len(payload) > FEED_JPEG_BYTES else None))
     page.goto(console.url)
     client = _wait(page, lambda: next((c for k, c in console.server.get_clients().items() if k not in known), None),
                    60, "the browser to connect")
@@ -200,7 +209,7 @@ def test_three_clicks_to_hold_in_chromium(console, browser):
 
     # Click 2 and 3.
     _start(page, ctrl)
-    n0, t0 = len(feed_times), time.perf_counter()
+    n0, shown0, t0 = len(feed_times), page.evaluate("() => window.rvcFeedFrames"), time.perf_counter()
     sim0 = ctrl.snapshot().sim_t
     cpu0 = _cpu_s()
     page.wait_for_timeout(3000)
@@ -212,14 +221,15 @@ def test_three_clicks_to_hold_in_chromium(console, browser):
                   HOLD_TIMEOUT_S, "the hold", step_ms=500)
     wall = time.perf_counter() - t0
     fps = (len(feed_times) - n0) / wall
+    shown_fps = (page.evaluate("() => window.rvcFeedFrames") - shown0) / wall
     cores = [(b - a) / wall for a, b in zip(cpu0, _cpu_s())]
     snap = ctrl.snapshot()
     page.screenshot(path=str(SHOTS / "3_hold.png"), timeout=120_000)
     rcm_readout = _text(page, "#rvc-rcm-max")
 
     rtf = (snap.sim_t - sim0) / wall
-    print(f"\nfeed received by Chromium: {fps:.1f} frames/s while the procedure ran, page at {raf_fps:.1f} "
-          "animation frames/s "
+    print(f"\nfeed received by Chromium: {fps:.1f} frames/s while the procedure ran, {shown_fps:.1f} taken in by "
+          f"the page, page at {raf_fps:.1f} animation frames/s "
           f"(sim {rtf:.2f}x real time, camera {1 / ctrl.world.frame_period:.0f} Hz); "
           f"click to goal readout {click_page_ms:.0f} ms in the page (the test's view, with its round trips to the "
           f"browser: {click_ms:.0f} ms; browser to server {click_in_ms:.0f} ms, server {console.click_ms:.0f} ms); "
