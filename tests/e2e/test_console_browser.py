@@ -59,6 +59,8 @@ pytestmark = [pytest.mark.slow, pytest.mark.skipif(not Path(CHROMIUM).exists() a
 def _cpu_s() -> tuple[float, float]:
     """CPU seconds so far of this process (the console) and of the Chromium processes under it, from
     ``/proc`` (Linux; NaN elsewhere): the browser's share of the 2 cores explains the feed's rate."""
+    if not Path("/proc/self/stat").exists():
+        return float("nan"), float("nan")
     tick = os.sysconf("SC_CLK_TCK")
     try:
         procs = {}
