@@ -332,10 +332,14 @@ def test_the_tip_vanishing_into_the_vein_stops_the_insertion_saying_so():
     s, _ = lowering()
     s, _ = run(s, [obs(0.5, contact=True), obs(0.7)])
     assert s.phase is Phase.INSERT
+    inserting = s
     s, c = nav.step(s, obs(0.8, retreat_puncture=True, motion_done=False), P)
     assert s.phase is Phase.PUNCTURE and c.motion == "stop" and s.message == "puncture (tip vanished into the vein)"
     s, c = nav.step(s, obs(0.85), P)
     assert s.phase is Phase.HOLD and c.motion == "stop"
+    # the message names the rule of the tip-retreat cue that fired (the weakest, a slip that stays, is told apart)
+    s, _ = nav.step(inserting, obs(0.8, retreat_puncture=True, retreat_rule="sustained", motion_done=False), P)
+    assert s.message == "puncture (tip vanished into the vein: it slipped back and stayed)"
 
 
 def test_an_unseen_tip_pauses_the_insertion_resumes_it_and_then_stops_it():

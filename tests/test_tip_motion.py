@@ -124,6 +124,7 @@ def test_retreat_fires_within_a_few_frames_of_the_tip_vanishing():
     first = next(i for i, r in enumerate(readings) if r.fired)
     assert 50 <= first <= 50 + 3
     assert readings[first].retreat_px == pytest.approx(10.0, abs=2.0)
+    assert readings[first].rule == "jump" and not any(r.rule for r in readings[:first])
 
 
 def test_retreat_that_builds_over_frames_or_flickers_is_still_caught_promptly():
@@ -140,7 +141,8 @@ def test_retreat_that_builds_over_frames_or_flickers_is_still_caught_promptly():
 def test_a_small_retreat_that_stays_is_caught_by_the_sustained_rule():
     """Where the tip stays half visible in the blood the estimate slips back only ~3 px and stays."""
     readings = _insert(TipRetreat(), 90, retreat_at=50, retreat_px=3.0)
-    assert 54 <= next(i for i, r in enumerate(readings) if r.fired) <= 57
+    first = next(i for i, r in enumerate(readings) if r.fired)
+    assert 54 <= first <= 57 and readings[first].rule == "sustained"
     jump_only = TipRetreat(sustained_px=4.0, sustained_count=8, sustained_window=8)
     assert not any(r.fired for r in _insert(jump_only, 90, retreat_at=50, retreat_px=3.0))
 

@@ -156,7 +156,16 @@ def _unexplained(now, ref, J) -> np.ndarray:
 @dataclass(frozen=True)
 class RetreatReading:
     retreat_px: float | None  # how far the newest estimate lies behind the explained tip (None: not enough frames)
-    fired: bool
+    rule: str | None = None  # the rule that fired (a key of RETREAT_RULES), None: none did
+
+    @property
+    def fired(self) -> bool:
+        return self.rule is not None
+
+
+# What each of TipRetreat's rules saw (its docstring gives their parameters), for the stop's message.
+RETREAT_RULES = {"jump": "it jumped back", "sustained": "it slipped back and stayed",
+                 "anchored": "it slid back from where the insertion began", "faded": "it faded"}
 
 
 class TipRetreat:
@@ -239,12 +248,16 @@ class TipRetreat:
             self._frames.append((np.asarray(px, float).copy(), np.asarray(xyz, float).copy()))
         self._anchor = list(self._frames)[-self.k:] if len(self._frames) >= 3 else []  # where the insertion began
 
-    def _fired(self) -> bool:
+    def _fired(self) -> str | None:
+        """The first rule of :data:`RETREAT_RULES` that fires on the readings so far, or None."""
         last = list(self._readings)
-        return (sum(r >= self.threshold_px for r in last[-self.window:]) >= self.consecutive
-                or sum(r >= self.sustained_px for r in last[-self.sustained_window:]) >= self.sustained_count
-                or sum(r >= self.anchored_px for r in self._anchored) >= self.consecutive
-                or self._faded())
+        if sum(r >= self.threshold_px for r in last[-self.window:]) >= self.consecutive:
+            return "jump"
+        if sum(r >= self.sustained_px for r in last[-self.sustained_window:]) >= self.sustained_count:
+            return "sustained"
+        if sum(r >= self.anchored_px for r in self._anchored) >= self.consecutive:
+            return "anchored"
+        return "faded" if self._faded() else None
 
     def _faded(self) -> bool:
         """The fading rule of the class docstring."""
@@ -266,7 +279,7 @@ class TipRetreat:
             self._anchor.append(frame)
         if len(self._frames) < self.k + self.gap:
             self._frames.append(frame)
-            return RetreatReading(None, False)
+            return RetreatReading(None)
         forward = needle_heading_px(J, axis)
         self._anchored.append(-float(_unexplained([frame], self._anchor, J) @ forward))
         retreat = -float(_unexplained([frame], reference, J) @ forward)

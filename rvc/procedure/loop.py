@@ -371,6 +371,7 @@ class ProcedureLoop:
             puncture=bool(self._puncture is not None and self._puncture.punctured
                           and (self.puncture_detector.stops_insertion or self.tip_odometry.active)),
             retreat_puncture=bool(self._retreat is not None and self._retreat.fired and not self.tip_odometry.active),
+            retreat_rule=None if self._retreat is None else self._retreat.rule,
             motion_done=self._motion_done(), request=request, goal_shift_px=self._goal_shift,
             focus_change=None if self._focus is None else self._focus.change,
             eye_moved=bool(self._focus is not None and self._focus.fired), decoy_px=decoy,

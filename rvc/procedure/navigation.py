@@ -20,6 +20,7 @@ import numpy as np
 
 from rvc.control.visual_servo import (BroydenJacobian, ServoParams, needle_heading_px, observe, probe_jacobian,
                                       restart_reference, servo_step)
+from rvc.perception.tip_motion import RETREAT_RULES
 from rvc.types import TipEstimate
 
 
@@ -243,6 +244,7 @@ class Observation:
     slide_contact: bool = False  # the tip slid in the image while the robot only descended (tip_motion.py)
     puncture: bool = False  # puncture detector fired on this frame
     retreat_puncture: bool = False  # the tip vanished into the vein: its estimate fell back along the needle
+    retreat_rule: str | None = None  # how it did (a key of rvc.perception.tip_motion.RETREAT_RULES), for the message
     motion_done: bool = True  # the tracker has reached the current waypoint and is at rest
     request: str | None = None  # operator: start, stop, estop, retract, reset
     goal_shift_px: tuple[float, float] = (0.0, 0.0)  # image motion of the retina since Start (the goal moves with it)
@@ -684,7 +686,8 @@ def _insert(state: NavState, obs: Observation, params: ProcedureParams):
     if obs.eye_moved:
         return _withdraw(state, obs, params, "insertion")
     if obs.puncture or obs.retreat_puncture:
-        cue = "puncture network" if obs.puncture else "tip vanished into the vein"
+        cue = "puncture network" if obs.puncture else "tip vanished into the vein" + (
+            f": {RETREAT_RULES[obs.retreat_rule]}" if obs.retreat_rule in RETREAT_RULES else "")
         return _enter(state, Phase.PUNCTURE, obs.t, "puncture", waypoint=None, message=f"puncture ({cue})"), Command("stop")
     if _tip_px(obs, params) is None:
         if obs.t - state.tip_seen_t > params.tip_lost_s:
