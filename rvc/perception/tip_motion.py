@@ -248,7 +248,7 @@ class TipRetreat:
             self._frames.append((np.asarray(px, float).copy(), np.asarray(xyz, float).copy()))
         self._anchor = list(self._frames)[-self.k:] if len(self._frames) >= 3 else []  # where the insertion began
 
-    def _fired(self) -> str | None:
+    def _rule(self) -> str | None:
         """The first rule of :data:`RETREAT_RULES` that fires on the readings so far, or None."""
         last = list(self._readings)
         if sum(r >= self.threshold_px for r in last[-self.window:]) >= self.consecutive:
@@ -272,7 +272,7 @@ class TipRetreat:
         insertion moves the tip along +axis), ``J`` px per m of robot XY."""
         self._confidence.append(0.0 if tip is None else float(tip.confidence))
         if tip is None or tip.confidence < self.min_confidence:
-            return RetreatReading(None, self._fired())
+            return RetreatReading(None, self._rule())
         frame = (np.array([tip.u, tip.v]), np.asarray(tip_xyz, float).copy())
         reference = list(self._frames)[:self.k]
         if len(self._anchor) < self.k and len(self._frames) < self.k + self.gap:
@@ -286,4 +286,4 @@ class TipRetreat:
         self._readings.append(retreat)
         if -self.ahead_px < retreat < self.sustained_px:
             self._frames.append(frame)
-        return RetreatReading(retreat, self._fired())
+        return RetreatReading(retreat, self._rule())

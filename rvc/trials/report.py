@@ -175,7 +175,7 @@ def write_report(folder: Path) -> Path:
              f"puncture, placement within 30 um); {summary['aborted']} ended otherwise; "
              f"{_count(summary['double_punctures'], 'double puncture')}; {summary.get('damage', 0)} with damage. "
              f"Simulated {summary['realtime_factor']:.2f} x real time"
-             f"{' (' + wall_use_text(summary) + ')' if summary.get('wall_use_s') else ''}"
+             f"{f' ({use})' if (use := wall_use_text(summary)) else ''}"
              f"{', the tip networks in ' + summary['tip_precision'] if summary.get('tip_precision') else ''}. "
              "Every figure is from the simulator's ground truth.",
              "", "| metric | ours | paper |", "| --- | --- | --- |"]
